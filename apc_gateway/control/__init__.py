@@ -1,0 +1,51 @@
+"""The MIMO-APC control core: numpy/scipy only, no I/O, no clocks.
+
+Typical use::
+
+    from apc_gateway.control import (ArxModel, DriverBlock, ActuatorLimits,
+                                     AdaptationSettings, MimoApc)
+    ctrl = MimoApc(model, horizon=4, sample_time=1.0,
+                   driver=DriverBlock.first_order(3.0, 1.0, 4, outputs=2),
+                   limits=ActuatorLimits(0.0, 10.0, size=2),
+                   adaptation=AdaptationSettings(forgetting=1.0, reset_threshold=0.5))
+    u = ctrl.step(y, ysp)        # AUTO
+    ctrl.track(y, u_manual)      # MANUAL / HOLD: learn from what the plant got
+"""
+
+from .arx import ArxModel, incremental_to_absolute
+from .controller import ControllerDiagnostics, MimoApc, OffsetMode
+from .driver import DriverBlock, ReferenceModel
+from .errors import ControlError, DimensionError, MeasurementError, ParameterError
+from .law import LawStatus, solve_law
+from .limits import ActuatorLimits
+from .mrls import AdaptationEvent, AdaptationSettings, Mrls
+from .performance import iae, ise, itae, overshoot, settling_time
+from .prediction import HorizonPredictor, PredictionCoefficients, prediction_coefficients
+
+__all__ = [
+    "ActuatorLimits",
+    "AdaptationEvent",
+    "AdaptationSettings",
+    "ArxModel",
+    "ControlError",
+    "ControllerDiagnostics",
+    "DimensionError",
+    "DriverBlock",
+    "HorizonPredictor",
+    "LawStatus",
+    "MeasurementError",
+    "MimoApc",
+    "Mrls",
+    "OffsetMode",
+    "ParameterError",
+    "PredictionCoefficients",
+    "ReferenceModel",
+    "iae",
+    "incremental_to_absolute",
+    "ise",
+    "itae",
+    "overshoot",
+    "prediction_coefficients",
+    "settling_time",
+    "solve_law",
+]

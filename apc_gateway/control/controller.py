@@ -1,0 +1,437 @@
+"""The MIMO adaptive predictive controller (Algorithm 1 of the paper).
+
+One call of :meth:`MimoApc.step` at sample ``k``:
+
+1. *Adaptation mechanism* (section 3): update Theta from ``y(k)`` and the regressor of
+   past values (the inputs recorded are those actually applied).
+2. *Predictive model*: recompute ``E^(Np)``, ``G^(Np)``, ``H`` from the updated model
+   (eqs. 19-27, :class:`~apc_gateway.control.prediction.HorizonPredictor`).
+3. *Driver block*: ``y_d(k+Np)`` from the measured output towards the setpoint (29)-(33).
+4. *Control law* (28), then actuator rate and range limits; the limited value is the one
+   the model will learn from.
+
+Offset-free tracking
+--------------------
+The ARX model of eq. (1) in absolute values has no constant term, so on a plant with an
+operating-point offset (an affine plant, or a constant load disturbance) the law settles
+with a steady-state error. Two documented remedies are offered by ``offset``:
+
+``"bias"``
+    A constant regressor 1 is appended to ``psi`` and MRLS estimates a constant term
+    ``c`` (initialised so that the prior model is at rest at ``(y0, u0)``). At steady
+    state the adapted model predicts ``y(k)`` exactly, so the law's fixed point is
+    ``y = y_sp``. Needs adaptation (it is the estimator that removes the offset).
+``"delta"``
+    The model is identified in increments, ``Dy(k) = sum A_i Dy(k-i) + sum B_i Du(k-i)``,
+    and predicted with the equivalent absolute model of orders ``n+1, m+1``
+    (:func:`~apc_gateway.control.arx.incremental_to_absolute`), which has an integrator
+    per output. At rest the law is at its fixed point only when ``y = y_sp``, with or
+    without adaptation; constant offsets never enter the estimator.
+``"none"``
+    The paper's model as printed.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass
+from typing import Literal
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from ._checks import as_finite_vector, positive_int
+from .arx import ArxModel, incremental_to_absolute
+from .driver import DriverBlock
+from .errors import DimensionError, ParameterError
+from .law import LawStatus, solve_law
+from .limits import ActuatorLimits
+from .mrls import AdaptationEvent, AdaptationSettings, Mrls
+from .prediction import HorizonPredictor
+
+__all__ = ["ControllerDiagnostics", "MimoApc", "OffsetMode"]
+
+OffsetMode = Literal["none", "bias", "delta"]
+
+
+@dataclass(frozen=True)
+class ControllerDiagnostics:
+    """A snapshot of what the controller did at its last sample.
+
+    Attributes
+    ----------
+    sample : int
+        Samples processed (``step`` and ``track``).
+    prediction_error : tuple of float
+        A-priori one-step prediction error ``e_k`` per output (output units).
+    trace_p : float
+        ``trace(P)`` of the estimator.
+    resets : int
+        Covariance resets so far.
+    trace_bound_count : int
+        Times the trace bound engaged.
+    adapted : bool
+        Whether the estimator updated Theta at the last sample.
+    h_rcond : float
+        Reciprocal condition number of ``H`` at the last ``step`` (1 is best).
+    law_status : str
+        ``"ok"``, ``"ill_conditioned"`` or ``"singular"`` (see
+        :class:`~apc_gateway.control.law.LawStatus`).
+    limited : tuple of bool
+        Inputs changed by the actuator limits at the last ``step``.
+    desired : tuple of float
+        ``y_d(k+Np)`` of the last ``step``.
+    u_law : tuple of float
+        The law's output before limiting.
+    """
+
+    sample: int
+    prediction_error: tuple[float, ...]
+    trace_p: float
+    resets: int
+    trace_bound_count: int
+    adapted: bool
+    h_rcond: float
+    law_status: str
+    limited: tuple[bool, ...]
+    desired: tuple[float, ...]
+    u_law: tuple[float, ...]
+
+    def as_dict(self) -> dict[str, object]:
+        """Return a JSON-friendly dict."""
+        return asdict(self)
+
+
+class MimoApc:
+    """MIMO adaptive predictive controller.
+
+    Parameters
+    ----------
+    model : ArxModel
+        Prior model (absolute ARX, or the increments model when ``offset="delta"``); its
+        constant term, if any, is ignored unless ``offset="bias"``.
+    horizon : int
+        Prediction horizon ``Np >= 1``.
+    sample_time : float
+        Controller period ``T`` in seconds.
+    driver : DriverBlock
+        Desired-trajectory generator; its horizon must equal ``horizon``.
+    limits : ActuatorLimits, optional
+        Input range and rate limits; unlimited by default.
+    adaptation : AdaptationSettings, optional
+        ``None`` keeps the model fixed (the paper's drone case; prediction errors are
+        still computed).
+    offset : {"none", "bias", "delta"}
+        Offset-free remedy, see the module documentation.
+    y0 : array_like, shape (r,), optional
+        Output at the operating point; fills the output history. Zeros by default.
+    u0 : array_like, shape (s,), optional
+        Input at the operating point; fills the input history. Zeros by default.
+    rcond_min : float
+        Reciprocal condition number of ``H`` below which the law is damped.
+    """
+
+    def __init__(
+        self,
+        model: ArxModel,
+        *,
+        horizon: int,
+        sample_time: float,
+        driver: DriverBlock,
+        limits: ActuatorLimits | None = None,
+        adaptation: AdaptationSettings | None = None,
+        offset: OffsetMode = "none",
+        y0: ArrayLike | None = None,
+        u0: ArrayLike | None = None,
+        rcond_min: float = 1e-9,
+    ) -> None:
+        if offset not in ("none", "bias", "delta"):
+            raise ParameterError(f"offset must be 'none', 'bias' or 'delta', got {offset!r}")
+        if not (isinstance(sample_time, int | float) and sample_time > 0):
+            raise ParameterError(f"sample_time must be > 0 s, got {sample_time!r}")
+        self.horizon = positive_int(horizon, "horizon")
+        if driver.horizon != self.horizon or driver.r != model.r:
+            raise DimensionError(
+                f"driver block is for horizon {driver.horizon} and {driver.r} outputs, the "
+                f"controller for horizon {self.horizon} and {model.r} outputs"
+            )
+        if not (0.0 < rcond_min < 1.0):
+            raise ParameterError(f"rcond_min must be in (0, 1), got {rcond_min!r}")
+        self.r, self.s, self.n, self.m = model.r, model.s, model.n, model.m
+        r, s, n, m = self.r, self.s, self.n, self.m
+        self.sample_time = float(sample_time)
+        self.offset: OffsetMode = offset
+        self.driver = driver
+        self.limits = limits if limits is not None else ActuatorLimits.unlimited(s)
+        if np.shape(self.limits.u_min) != (s,):
+            raise DimensionError(f"limits are for {np.shape(self.limits.u_min)} inputs, need {s}")
+        self.rcond_min = float(rcond_min)
+        y_init = np.zeros(r) if y0 is None else as_finite_vector(y0, r, "y0")
+        u_init = np.zeros(s) if u0 is None else as_finite_vector(u0, s, "u0")
+
+        # Orders of the absolute model used for prediction.
+        self._na, self._ma = (n + 1, m + 1) if offset == "delta" else (n, m)
+        bias = offset == "bias"
+        self._bias = bias
+        self._dA, self._dB = r * self._na, s * self._ma
+        # Regressor of the absolute model: [y(k-1..k-na) | u(k-1..k-ma) | 1].
+        self._x = np.concatenate(
+            [np.tile(y_init, self._na), np.tile(u_init, self._ma), np.ones(int(bias))]
+        )
+        self._predictor = HorizonPredictor(r, s, self._na, self._ma, self.horizon, bias=bias)
+        self._M = self._predictor.M  # Theta^T of the absolute model, (r, d)
+
+        theta0 = model.to_theta()[: r * n + s * m]
+        if bias:
+            c0 = y_init - model.A.sum(axis=0) @ y_init - model.B.sum(axis=0) @ u_init
+            theta0 = np.vstack([theta0, c0])
+        self._settings = adaptation
+        # In absolute modes the estimator updates the predictor's model rows in place.
+        storage = None if offset == "delta" else self._M.T
+        self._mrls = Mrls(theta0, adaptation or AdaptationSettings(frozen=True), storage=storage)
+        self._adaptive = adaptation is not None
+        # Increment regressor (delta mode): [Dy(k-1..k-n) | Du(k-1..k-m)].
+        self._dpsi = np.zeros(r * n + s * m)
+
+        self._driver_y = np.tile(y_init, (driver.p, 1))
+        self._driver_sp = np.tile(y_init, (driver.q, 1))
+        self._u = u_init.copy()
+        self._sample = 0
+        self._h_rcond = 1.0
+        self._law_status = LawStatus.OK
+        self._limited = np.zeros(s, dtype=bool)
+        self._desired = y_init.copy()
+        self._u_law = u_init.copy()
+        self._refresh_model()
+
+    # ------------------------------------------------------------ properties
+    @property
+    def u(self) -> np.ndarray:
+        """Input applied at the last sample, shape ``(s,)`` (a copy)."""
+        return self._u.copy()
+
+    @property
+    def adaptive(self) -> bool:
+        """Whether an adaptation mechanism is configured."""
+        return self._adaptive
+
+    @property
+    def frozen(self) -> bool:
+        """Whether adaptation is currently frozen."""
+        return self._mrls.frozen
+
+    @frozen.setter
+    def frozen(self, value: bool) -> None:
+        if not self._adaptive and not value:
+            raise ParameterError("this controller has a fixed model: adaptation cannot start")
+        self._mrls.frozen = bool(value)
+
+    @property
+    def estimator(self) -> Mrls:
+        """The MRLS estimator (Theta, P, counters)."""
+        return self._mrls
+
+    @property
+    def model(self) -> ArxModel:
+        """The current estimate as an :class:`ArxModel` (increments model in delta mode)."""
+        return ArxModel.from_theta(self._mrls.theta, self.r, self.s, self.n, self.m)
+
+    @property
+    def prediction_model(self) -> ArxModel:
+        """The absolute model the law predicts with (orders ``n+1, m+1`` in delta mode)."""
+        if self.offset != "delta":
+            return self.model
+        return ArxModel.from_theta(self._M.T, self.r, self.s, self._na, self._ma)
+
+    @property
+    def diagnostics(self) -> ControllerDiagnostics:
+        """Snapshot of the last sample (allocated on access, not in the hot path)."""
+        est = self._mrls
+        return ControllerDiagnostics(
+            sample=self._sample,
+            prediction_error=tuple(float(v) for v in est.last_error),
+            trace_p=float(est.trace),
+            resets=est.resets,
+            trace_bound_count=est.trace_bound_count,
+            adapted=est.updated,
+            h_rcond=float(self._h_rcond),
+            law_status=self._law_status.name.lower(),
+            limited=tuple(bool(v) for v in self._limited),
+            desired=tuple(float(v) for v in self._desired),
+            u_law=tuple(float(v) for v in self._u_law),
+        )
+
+    def drain_events(self) -> list[AdaptationEvent]:
+        """Return the adaptation events since the last call (oldest first)."""
+        return self._mrls.drain_events()
+
+    def request_covariance_reset(self) -> None:
+        """Reset the covariance now (operator request); recorded as an event."""
+        self._mrls.reset_covariance("request")
+
+    # --------------------------------------------------------------- samples
+    def step(self, y: ArrayLike, ysp: ArrayLike) -> np.ndarray:
+        """Run one sample in automatic mode and return the input to apply.
+
+        Parameters
+        ----------
+        y : array_like, shape (r,)
+            Measured outputs ``y(k)``.
+        ysp : array_like, shape (r,)
+            Setpoints ``y_sp(k)``.
+
+        Returns
+        -------
+        ndarray, shape (s,)
+            ``u(k)`` after actuator limits; always finite. It is recorded as applied.
+
+        Raises
+        ------
+        MeasurementError
+            If ``y`` or ``ysp`` has a NaN or infinite element; nothing is changed.
+        DimensionError
+            If a shape is wrong; nothing is changed.
+        """
+        yk = as_finite_vector(y, self.r, "y")
+        spk = as_finite_vector(ysp, self.r, "ysp")
+        self._observe(yk)
+        dsp = self._driver_sp
+        if dsp.shape[0] > 1:
+            dsp[1:] = dsp[:-1]
+        dsp[0] = spk
+        yd = self.driver.desired(self._driver_y, dsp)
+        pred = self._predictor
+        rhs = yd - pred.free_response(self._x)
+        u_law, self._h_rcond, self._law_status = solve_law(pred.H, rhs, self._u, self.rcond_min)
+        u, self._limited = self.limits.apply(u_law, self._u, self.sample_time)
+        self._desired = yd
+        self._u_law = u_law
+        self._apply(u)
+        return u.copy()
+
+    def track(self, y: ArrayLike, u_applied: ArrayLike) -> None:
+        """Run one sample in manual/hold mode: learn from the input the plant really got.
+
+        Parameters
+        ----------
+        y : array_like, shape (r,)
+            Measured outputs ``y(k)``.
+        u_applied : array_like, shape (s,)
+            The input applied at this sample (operator's value, safe output, ...).
+
+        Raises
+        ------
+        MeasurementError, DimensionError
+            As :meth:`step`; nothing is changed.
+        """
+        yk = as_finite_vector(y, self.r, "y")
+        uk = as_finite_vector(u_applied, self.s, "u_applied")
+        self._observe(yk)
+        dsp = self._driver_sp
+        if dsp.shape[0] > 1:
+            dsp[1:] = dsp[:-1]
+        dsp[0] = yk  # the setpoint history tracks the output while not in AUTO
+        self._limited = np.zeros(self.s, dtype=bool)
+        self._u_law = uk
+        self._desired = yk
+        self._apply(uk)
+
+    # ------------------------------------------------------------- internals
+    def _observe(self, yk: np.ndarray) -> None:
+        """Adapt on ``y(k)``, then shift the histories to sample ``k``.
+
+        Afterwards ``x = [y(k) .. y(k-na+1) | 0, u(k-1) .. u(k-ma+1) | 1]``: the ``u(k)``
+        slot is zero until :meth:`_apply` fills it, so ``K^(Np) x`` is the free response.
+        """
+        x, r, dA = self._x, self.r, self._dA
+        est = self._mrls
+        if self.offset == "delta":
+            n, dBn = self.n, self.s * self.m
+            dpsi = self._dpsi
+            dpsi[: r * n] = x[: r * n] - x[r : r * (n + 1)]
+            dpsi[r * n :] = x[dA : dA + dBn] - x[dA + self.s : dA + self.s + dBn]
+            est.update(dpsi, yk - x[:r])
+        else:
+            est.update(x, yk)
+        if est.updated:
+            self._refresh_model()
+        self._sample += 1
+        x[r:dA] = x[: dA - r]
+        x[:r] = yk
+        s, dB = self.s, self._dB
+        x[dA + s : dA + dB] = x[dA : dA + dB - s]
+        x[dA : dA + s] = 0.0
+        dy = self._driver_y
+        if dy.shape[0] > 1:
+            dy[1:] = dy[:-1]
+        dy[0] = yk
+
+    def _apply(self, uk: np.ndarray) -> None:
+        """Record ``u(k)`` as the input applied at sample ``k``."""
+        self._x[self._dA : self._dA + self.s] = uk
+        self._u = uk
+
+    def _refresh_model(self) -> None:
+        """Rebuild the absolute prediction model and its coefficients from Theta."""
+        if self.offset != "delta":
+            self._predictor.update()  # Theta^T is stored in the predictor's model rows
+        else:
+            theta_t = self._mrls.theta.T
+            r, s, n, m = self.r, self.s, self.n, self.m
+            A = theta_t[:, : r * n].reshape(r, n, r).transpose(1, 0, 2)
+            B = theta_t[:, r * n :].reshape(r, m, s).transpose(1, 0, 2)
+            A_abs, B_abs = incremental_to_absolute(A, B)
+            self._M[:, : self._dA] = A_abs.transpose(1, 0, 2).reshape(r, -1)
+            self._M[:, self._dA :] = B_abs.transpose(1, 0, 2).reshape(r, -1)
+            self._predictor.update(self._M)
+
+    # ----------------------------------------------------------- persistence
+    def state(self) -> Mapping[str, object]:
+        """Return everything needed to warm-start an identical controller."""
+        return {
+            "structure": self.structure(),
+            "estimator": self._mrls.state(),
+            "x": self._x.copy(),
+            "driver_y": self._driver_y.copy(),
+            "driver_sp": self._driver_sp.copy(),
+            "u": self._u.copy(),
+            "sample": self._sample,
+        }
+
+    def structure(self) -> dict[str, object]:
+        """The model structure a stored state must match to be restored."""
+        return {
+            "r": self.r,
+            "s": self.s,
+            "n": self.n,
+            "m": self.m,
+            "horizon": self.horizon,
+            "offset": self.offset,
+            "driver_p": self.driver.p,
+            "driver_q": self.driver.q,
+        }
+
+    def restore(self, state: Mapping[str, object]) -> None:
+        """Restore a state from :meth:`state`.
+
+        Raises
+        ------
+        DimensionError
+            If the stored structure differs from this controller's.
+        """
+        if dict(state["structure"]) != self.structure():  # type: ignore[call-overload]
+            raise DimensionError(
+                f"stored controller structure {state['structure']} differs from {self.structure()}"
+            )
+        arrays = {
+            key: np.array(state[key], dtype=float) for key in ("x", "driver_y", "driver_sp", "u")
+        }
+        for key, arr in arrays.items():
+            current = getattr(self, "_" + key)
+            if arr.shape != current.shape or not np.isfinite(arr).all():
+                raise DimensionError(f"stored {key} has shape {arr.shape}, need {current.shape}")
+        self._mrls.restore(state["estimator"])  # type: ignore[arg-type]
+        for key, arr in arrays.items():
+            setattr(self, "_" + key, arr)
+        self._sample = int(state["sample"])  # type: ignore[call-overload]
+        self._refresh_model()

@@ -1,0 +1,315 @@
+"""Adaptation mechanism: supervised multivariable recursive least squares (MRLS).
+
+Eqs. (34)-(38) of the paper under the covariance-reset supervision of section 3.
+
+With the paper's weighting ``a = 1`` one update at sample ``k`` is::
+
+    e_k     = y_k - Theta_{k-1}^T psi_k                            (34)
+    L_k     = P_{k-1} psi_k / (gamma + psi_k^T P_{k-1} psi_k)        (35)-(36)
+    Theta_k = Theta_{k-1} + L_k e_k^T                               (37)
+    P_k     = (I - L_k psi_k^T) P_{k-1} / gamma                     (38, as in DESIGN.md)
+
+``Theta`` has shape ``(d, r)`` with ``d = r n + s m`` (+1 with a bias regressor); one
+covariance ``P`` (``d x d``) serves every output because all outputs share the regressor.
+
+Supervision, evaluated every sample in this order:
+
+1. **Covariance reset**: when ``|e_i| > reset_threshold_i`` for any output, ``P`` is reset
+   to ``P0`` (fast re-adaptation after a plant change); a hold-off of ``reset_holdoff``
+   samples keeps one long transient from resetting every sample.
+2. **Freeze** and **dead zone**: no update when adaptation is frozen or when every
+   ``|e_i| <= dead_zone_i`` (noise must not drive the estimate).
+3. **Trace bound**: with ``gamma < 1`` and poor excitation ``P`` grows as ``gamma^-k``
+   (covariance wind-up); ``P`` is scaled down whenever ``trace(P) > trace_max``.
+4. **Numerical guard**: a non-positive or non-finite denominator, or (checked every 64
+   updates) a non-finite ``P`` or a non-positive diagonal, resets ``P``.
+
+Every reset and every engagement of the trace bound is counted and recorded as an
+:class:`AdaptationEvent` with its cause.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike
+from scipy.linalg import blas
+
+from ._checks import broadcast_vector, positive_int
+from .errors import DimensionError, ParameterError
+
+__all__ = ["AdaptationEvent", "AdaptationSettings", "Mrls"]
+
+_CHECK_EVERY = 64
+_dsymv, _dger, _dsyr, _dgemv = blas.dsymv, blas.dger, blas.dsyr, blas.dgemv
+_ddot, _idamax = blas.ddot, blas.idamax
+
+
+@dataclass(frozen=True)
+class AdaptationSettings:
+    """Settings of the adaptation mechanism.
+
+    Attributes
+    ----------
+    forgetting : float
+        Forgetting factor ``gamma`` in ``(0, 1]``; the paper suggests 0.98-0.995, and 1 for
+        the quadruple tank.
+    p0 : float
+        Initial (and reset) diagonal of ``P``, ``> 0``.
+    reset_threshold : float or None
+        Prediction-error limit (output units) above which ``P`` is reset; ``None`` for no
+        resets. A scalar or one value per output (see :meth:`Mrls.__init__`).
+    reset_holdoff : int
+        Samples after a reset during which no further error-triggered reset happens.
+    trace_max : float or None
+        Bound on ``trace(P)``; ``None`` selects ``10 * d * p0``.
+    dead_zone : float
+        No update while every ``|e_i|`` is at most this (output units); 0 disables.
+    frozen : bool
+        Start with adaptation frozen (prediction errors are still computed).
+    """
+
+    forgetting: float = 1.0
+    p0: float = 1000.0
+    reset_threshold: float | tuple[float, ...] | None = None
+    reset_holdoff: int = 20
+    trace_max: float | None = None
+    dead_zone: float | tuple[float, ...] = 0.0
+    frozen: bool = False
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.forgetting) and 0.0 < self.forgetting <= 1.0):
+            raise ParameterError(f"forgetting must be in (0, 1], got {self.forgetting!r}")
+        if not (math.isfinite(self.p0) and self.p0 > 0.0):
+            raise ParameterError(f"p0 must be > 0, got {self.p0!r}")
+        if self.trace_max is not None and not (self.trace_max > 0.0):
+            raise ParameterError(f"trace_max must be > 0, got {self.trace_max!r}")
+        positive_int(self.reset_holdoff, "reset_holdoff", minimum=0)
+
+
+@dataclass(frozen=True)
+class AdaptationEvent:
+    """Something the supervision did.
+
+    Attributes
+    ----------
+    sample : int
+        Index of the update at which it happened.
+    kind : str
+        ``"covariance_reset"``, ``"trace_bound"`` (the bound engaged) or
+        ``"trace_bound_released"``.
+    cause : str
+        ``"prediction_error"``, ``"request"``, ``"numerical"`` or ``"trace_max"``.
+    value : float
+        The quantity that triggered it (``max |e_i| / threshold_i``, ``trace(P)``, ...).
+    """
+
+    sample: int
+    kind: str
+    cause: str
+    value: float
+
+
+class Mrls:
+    """Multivariable RLS estimator of ``Theta`` with covariance-reset supervision.
+
+    The covariance is stored as ``P = sigma * Q`` with ``Q`` symmetric (upper triangle
+    only, updated by the BLAS symmetric rank-1 routine) and a scalar ``sigma`` that
+    absorbs the forgetting factor and the trace bound, so ``P`` stays exactly symmetric
+    and one update costs a handful of BLAS level-2 calls.
+
+    Parameters
+    ----------
+    theta0 : array_like, shape (d, r)
+        Initial parameters (from a prior model, or zeros).
+    settings : AdaptationSettings
+    storage : ndarray, shape (d, r), optional
+        A Fortran-contiguous array to hold Theta (updated in place), e.g. a transposed
+        view of the predictor's model rows, so that the estimate needs no copy.
+    """
+
+    def __init__(
+        self,
+        theta0: ArrayLike,
+        settings: AdaptationSettings,
+        *,
+        storage: np.ndarray | None = None,
+    ) -> None:
+        theta = np.array(theta0, dtype=float, order="F")
+        if theta.ndim != 2 or min(theta.shape) < 1:
+            raise DimensionError(f"theta0 must have shape (d, r), got {theta.shape}")
+        if not np.isfinite(theta).all():
+            raise ParameterError("theta0 must contain only finite numbers")
+        if storage is not None:
+            if storage.shape != theta.shape or not storage.flags.f_contiguous:
+                raise DimensionError(f"storage must be Fortran-contiguous with shape {theta.shape}")
+            storage[:] = theta
+            theta = storage
+        self.settings = settings
+        self.theta = theta
+        self.d, self.r = theta.shape
+        self.gamma = float(settings.forgetting)
+        self._inv_gamma = 1.0 / self.gamma
+        self.p0 = float(settings.p0)
+        self.trace_max = (
+            float(settings.trace_max) if settings.trace_max is not None else 10.0 * self.d * self.p0
+        )
+        if settings.reset_threshold is None:
+            self._inv_threshold = None
+        else:
+            thr = broadcast_vector(settings.reset_threshold, self.r, "reset_threshold")
+            if (thr <= 0).any():
+                raise ParameterError(f"reset_threshold must be > 0, got {thr.tolist()}")
+            self._inv_threshold = 1.0 / thr
+        self._dead_zone = broadcast_vector(settings.dead_zone, self.r, "dead_zone")
+        self._use_dead_zone = bool((self._dead_zone > 0).any())
+        self.frozen = bool(settings.frozen)
+        self._Q = np.asfortranarray(np.eye(self.d))
+        self._sigma = self.p0
+        self._trace_q = float(self.d)
+        self.samples = 0
+        self.updates = 0
+        self.resets = 0
+        self.trace_bound_count = 0
+        self.trace_bounded = False
+        self.last_error = np.zeros(self.r)
+        self.updated = False
+        self._last_reset = -(10**9)
+        self.events: deque[AdaptationEvent] = deque(maxlen=256)
+
+    # ------------------------------------------------------------ covariance
+    @property
+    def P(self) -> np.ndarray:
+        """The covariance matrix ``P``, shape ``(d, d)`` (a symmetric copy)."""
+        Q = np.triu(self._Q)
+        return self._sigma * (Q + np.triu(Q, 1).T)
+
+    @property
+    def trace(self) -> float:
+        """``trace(P)``."""
+        return self._sigma * self._trace_q
+
+    def reset_covariance(self, cause: str = "request", value: float = 0.0) -> None:
+        """Reset ``P`` to ``p0 I`` and record an event."""
+        self._Q = np.asfortranarray(np.eye(self.d))
+        self._sigma = self.p0
+        self._trace_q = float(self.d)
+        self.resets += 1
+        self._last_reset = self.samples
+        self.events.append(AdaptationEvent(self.samples, "covariance_reset", cause, value))
+
+    def drain_events(self) -> list[AdaptationEvent]:
+        """Return the events recorded since the last call, oldest first, and forget them."""
+        out = list(self.events)
+        self.events.clear()
+        return out
+
+    # ----------------------------------------------------------------- update
+    def update(self, psi: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """Run one supervised MRLS step.
+
+        Parameters
+        ----------
+        psi : ndarray, shape (d,)
+            Regressor ``psi_k``.
+        y : ndarray, shape (r,)
+            Measured target ``y_k``.
+
+        Returns
+        -------
+        ndarray, shape (r,)
+            The a-priori prediction error ``e_k`` (eq. 34); also kept in ``last_error``.
+        """
+        if psi.shape != (self.d,) or y.shape != (self.r,):
+            raise DimensionError(
+                f"psi must have shape ({self.d},) and y ({self.r},), got {psi.shape} and {y.shape}"
+            )
+        self.samples += 1
+        e = _dgemv(-1.0, self.theta, psi, beta=1.0, y=y, trans=1)  # y - Theta^T psi (new)
+        self.last_error = e
+        self.updated = False
+        inv_thr = self._inv_threshold
+        if inv_thr is not None and self.samples - self._last_reset > self.settings.reset_holdoff:
+            w = e * inv_thr
+            ratio = abs(float(w[_idamax(w)]))
+            if ratio > 1.0:
+                self.reset_covariance("prediction_error", ratio)
+        if self.frozen or (self._use_dead_zone and (np.abs(e) <= self._dead_zone).all()):
+            return e
+        Q, sigma = self._Q, self._sigma
+        q = _dsymv(1.0, Q, psi)  # Q psi
+        denom = self.gamma + sigma * _ddot(psi, q)
+        if not (math.isfinite(denom) and denom > 0.0):
+            self.reset_covariance("numerical", denom if math.isfinite(denom) else 0.0)
+            return e
+        alpha = sigma / denom  # L = alpha q
+        _dger(alpha, q, e, a=self.theta, overwrite_a=1)  # (37)
+        _dsyr(-alpha, q, a=Q, overwrite_a=1)  # (38) without 1/gamma
+        self._trace_q -= alpha * _ddot(q, q)
+        sigma *= self._inv_gamma
+        self.updates += 1
+        self.updated = True
+        if self.updates % _CHECK_EVERY == 0:
+            sigma = self._check(sigma)
+        trace = sigma * self._trace_q
+        if trace > self.trace_max:
+            sigma *= self.trace_max / trace
+            if not self.trace_bounded:
+                self.trace_bounded = True
+                self.trace_bound_count += 1
+                self.events.append(
+                    AdaptationEvent(self.samples, "trace_bound", "trace_max", self.trace_max)
+                )
+        elif self.trace_bounded and trace < 0.5 * self.trace_max:
+            self.trace_bounded = False
+            self.events.append(
+                AdaptationEvent(self.samples, "trace_bound_released", "trace_max", trace)
+            )
+        self._sigma = sigma
+        return e
+
+    def _check(self, sigma: float) -> float:
+        """Fold ``sigma`` into ``Q``, re-sync the trace, reset if ``P`` went bad."""
+        Q = self._Q
+        Q *= sigma
+        diag = np.diag(Q)
+        if not (np.isfinite(np.triu(Q)).all() and (diag > 0.0).all()):
+            self.reset_covariance("numerical", 0.0)
+            return self._sigma
+        self._trace_q = float(diag.sum())
+        return 1.0
+
+    # ---------------------------------------------------------- persistence
+    def state(self) -> dict[str, np.ndarray | int | float | bool]:
+        """Return the estimator state (copies) for persistence."""
+        return {
+            "theta": np.ascontiguousarray(self.theta),
+            "P": self.P,
+            "samples": self.samples,
+            "updates": self.updates,
+            "resets": self.resets,
+            "trace_bound_count": self.trace_bound_count,
+        }
+
+    def restore(self, state: dict[str, np.ndarray | int | float | bool]) -> None:
+        """Restore a state produced by :meth:`state` (shapes must match)."""
+        theta = np.array(state["theta"], dtype=float, order="F")
+        P = np.array(state["P"], dtype=float, order="F")
+        if theta.shape != self.theta.shape or P.shape != (self.d, self.d):
+            raise DimensionError(
+                f"stored state has theta {theta.shape} and P {P.shape}, the estimator needs "
+                f"{self.theta.shape} and {(self.d, self.d)}"
+            )
+        if not (np.isfinite(theta).all() and np.isfinite(P).all()):
+            raise ParameterError("stored estimator state is not finite")
+        if not np.allclose(P, P.T, rtol=1e-9, atol=0.0) or not (np.diag(P) > 0).all():
+            raise ParameterError("stored covariance is not symmetric positive")
+        self.theta[:] = theta
+        self._Q = P
+        self._sigma = 1.0
+        self._trace_q = float(np.trace(P))
+        for key in ("samples", "updates", "resets", "trace_bound_count"):
+            setattr(self, key, int(state[key]))  # type: ignore[arg-type]
