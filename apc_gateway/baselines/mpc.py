@@ -260,6 +260,11 @@ class CondensedMpc:
         ``check_termination=10``. OSQP's own default of 25 makes every warm-started solve
         run at least 25 iterations, about twice the time of a settled drone sample here;
         checking every 10 gave the best mean and tail times in closed loop.
+    direct_solver : bool
+        Drive OSQP's compiled solver object directly (a private attribute of
+        ``osqp.OSQP``, used only when it has the expected methods) instead of the public
+        ``update``/``warm_start``/``solve``, whose wrapper costs about 8 us per sample.
+        ``False`` measures the MPC as the public API delivers it.
 
     Attributes
     ----------
@@ -307,6 +312,7 @@ class CondensedMpc:
         eps: float = 1e-5,
         max_iter: int = 4000,
         osqp_settings: Mapping[str, Any] | None = None,
+        direct_solver: bool = True,
     ) -> None:
         try:
             import osqp
@@ -433,7 +439,7 @@ class CondensedMpc:
         # and a derivative cache on each call (~8 us, as much as the ADMM iterations here),
         # so drive the compiled solver it wraps directly when it has the expected methods;
         # otherwise fall back to the public ``update``/``warm_start``/``solve``.
-        raw = getattr(self._solver, "_solver", None)
+        raw = getattr(self._solver, "_solver", None) if direct_solver else None
         needed = ("update_data_vec", "warm_start", "solve", "info", "solution")
         self._raw: Any = raw if all(hasattr(raw, a) for a in needed) else None
 

@@ -15,8 +15,9 @@ Typical use::
 from .arx import ArxModel, incremental_to_absolute
 from .controller import ControllerDiagnostics, MimoApc, OffsetMode
 from .driver import DriverBlock, ReferenceModel
+from .identify import fit_arx
 from .errors import ControlError, DimensionError, MeasurementError, ParameterError
-from .law import LawStatus, solve_law
+from .law import LawFactor, LawStatus, factorize_law, solve_law
 from .limits import ActuatorLimits
 from .mrls import AdaptationEvent, AdaptationSettings, Mrls
 from .performance import iae, ise, itae, overshoot, settling_time
@@ -32,6 +33,7 @@ __all__ = [
     "DimensionError",
     "DriverBlock",
     "HorizonPredictor",
+    "LawFactor",
     "LawStatus",
     "MeasurementError",
     "MimoApc",
@@ -41,6 +43,8 @@ __all__ = [
     "PredictionCoefficients",
     "ReferenceModel",
     "iae",
+    "factorize_law",
+    "fit_arx",
     "incremental_to_absolute",
     "ise",
     "itae",

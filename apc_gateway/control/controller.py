@@ -33,23 +33,56 @@ with a steady-state error. Two documented remedies are offered by ``offset``:
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass
 from typing import Literal
 
 import numpy as np
 from numpy.typing import ArrayLike
+from scipy.linalg import blas
 
 from ._checks import as_finite_vector, positive_int
-from .arx import ArxModel, incremental_to_absolute
+from .arx import ArxModel
 from .driver import DriverBlock
 from .errors import DimensionError, ParameterError
-from .law import LawStatus, solve_law
+from .law import LawFactor, factorize_law
 from .limits import ActuatorLimits
 from .mrls import AdaptationEvent, AdaptationSettings, Mrls
 from .prediction import HorizonPredictor
 
 __all__ = ["ControllerDiagnostics", "MimoApc", "OffsetMode"]
+
+_ddot, _dgemv = blas.ddot, blas.dgemv
+
+
+def _expansion_matrix(r: int, s: int, n: int, m: int) -> np.ndarray:
+    """Matrix ``T`` with ``[A'_1..A'_{n+1} | B'_1..B'_{m+1}] = Theta_delta^T T + [I 0..]``.
+
+    ``A'_1 = I + A_1``, ``A'_i = A_i - A_{i-1}``, ``A'_{n+1} = -A_n`` (likewise for B);
+    shape ``(r n + s m, r (n+1) + s (m+1))``. Its transpose-free product with the absolute
+    regressor, ``T @ x``, is the increments regressor ``[Dy(k-1)..Dy(k-n) | Du..]``.
+    """
+    T = np.zeros((r * n + s * m, r * (n + 1) + s * (m + 1)))
+    eye_r, eye_s = np.eye(r), np.eye(s)
+    for i in range(n):
+        T[i * r : (i + 1) * r, i * r : (i + 1) * r] = eye_r
+        T[i * r : (i + 1) * r, (i + 1) * r : (i + 2) * r] = -eye_r
+    rA, cA = r * n, r * (n + 1)
+    for i in range(m):
+        T[rA + i * s : rA + (i + 1) * s, cA + i * s : cA + (i + 1) * s] = eye_s
+        T[rA + i * s : rA + (i + 1) * s, cA + (i + 1) * s : cA + (i + 2) * s] = -eye_s
+    return T
+
+
+def _vector(value: ArrayLike, size: int, name: str) -> np.ndarray:
+    """Fast path of :func:`as_finite_vector` for float arrays of the right shape."""
+    if type(value) is np.ndarray and value.shape == (size,) and value.dtype == np.float64:
+        arr = value.copy()
+        if math.isfinite(_ddot(arr, arr)):
+            return arr
+    return as_finite_vector(value, size, name)
+
 
 OffsetMode = Literal["none", "bias", "delta"]
 
@@ -190,17 +223,25 @@ class MimoApc:
         storage = None if offset == "delta" else self._M.T
         self._mrls = Mrls(theta0, adaptation or AdaptationSettings(frozen=True), storage=storage)
         self._adaptive = adaptation is not None
-        # Increment regressor (delta mode): [Dy(k-1..k-n) | Du(k-1..k-m)].
-        self._dpsi = np.zeros(r * n + s * m)
+        # Delta mode: the increments regressor [Dy(k-1..k-n) | Du(k-1..k-m)] is a fixed
+        # linear map of the absolute one, and the absolute model a fixed map of Theta.
+        if offset == "delta":
+            self._eye_r = np.eye(r)
+            self._expand = _expansion_matrix(r, s, n, m)
 
         self._driver_y = np.tile(y_init, (driver.p, 1))
         self._driver_sp = np.tile(y_init, (driver.q, 1))
         self._u = u_init.copy()
         self._sample = 0
-        self._h_rcond = 1.0
-        self._law_status = LawStatus.OK
-        self._limited = np.zeros(s, dtype=bool)
-        self._desired = y_init.copy()
+        self._law: LawFactor | None = None
+        self._sp = y_init.copy()
+        # First-order driver folded into the free response (see step).
+        self._first_order = driver.p == 1 and driver.q == 1
+        self._mu = driver.mu
+        self._Kd = np.zeros_like(self._predictor.K)
+        self._Kd_diag = np.zeros_like(self._predictor.K)
+        self._Kd_diag[:, :r] = np.diag(driver.phi0)
+        self._KdT = self._Kd.T
         self._u_law = u_init.copy()
         self._refresh_model()
 
@@ -247,6 +288,7 @@ class MimoApc:
     def diagnostics(self) -> ControllerDiagnostics:
         """Snapshot of the last sample (allocated on access, not in the hot path)."""
         est = self._mrls
+        law = self._law or factorize_law(self._predictor.H, self.rcond_min)
         return ControllerDiagnostics(
             sample=self._sample,
             prediction_error=tuple(float(v) for v in est.last_error),
@@ -254,12 +296,21 @@ class MimoApc:
             resets=est.resets,
             trace_bound_count=est.trace_bound_count,
             adapted=est.updated,
-            h_rcond=float(self._h_rcond),
-            law_status=self._law_status.name.lower(),
-            limited=tuple(bool(v) for v in self._limited),
-            desired=tuple(float(v) for v in self._desired),
+            h_rcond=float(law.rcond),
+            law_status=law.status.name.lower(),
+            limited=tuple(bool(a != b) for a, b in zip(self._u, self._u_law, strict=True)),
+            desired=tuple(float(v) for v in self.desired()),
             u_law=tuple(float(v) for v in self._u_law),
         )
+
+    def desired(self) -> np.ndarray:
+        """``y_d(k+Np)`` of the last sample, shape ``(r,)`` (the setpoint in manual)."""
+        return self.driver.desired(self._driver_y, self._sp_history())
+
+    def _sp_history(self) -> np.ndarray:
+        if self._first_order:
+            return self._sp.reshape(1, -1)
+        return self._driver_sp
 
     def drain_events(self) -> list[AdaptationEvent]:
         """Return the adaptation events since the last call (oldest first)."""
@@ -292,21 +343,31 @@ class MimoApc:
         DimensionError
             If a shape is wrong; nothing is changed.
         """
-        yk = as_finite_vector(y, self.r, "y")
-        spk = as_finite_vector(ysp, self.r, "ysp")
+        yk = _vector(y, self.r, "y")
+        spk = _vector(ysp, self.r, "ysp")
         self._observe(yk)
-        dsp = self._driver_sp
-        if dsp.shape[0] > 1:
-            dsp[1:] = dsp[:-1]
-        dsp[0] = spk
-        yd = self.driver.desired(self._driver_y, dsp)
         pred = self._predictor
-        rhs = yd - pred.free_response(self._x)
-        u_law, self._h_rcond, self._law_status = solve_law(pred.H, rhs, self._u, self.rcond_min)
-        u, self._limited = self.limits.apply(u_law, self._u, self.sample_time)
-        self._desired = yd
+        if self._first_order:
+            # rhs = phi y(k) + mu ysp - K x = mu ysp - (K - [diag(phi) 0]) x, one BLAS call
+            rhs = _dgemv(-1.0, self._KdT, self._x, beta=1.0, y=self._mu * spk, trans=1)
+        else:
+            dsp = self._driver_sp
+            if dsp.shape[0] > 1:
+                dsp[1:] = dsp[:-1]
+            dsp[0] = spk
+            rhs = self.driver.desired(self._driver_y, dsp) - pred.K @ self._x
+        u_prev = self._u
+        factor = self._law
+        if factor is None:  # the model changed: factorise H again
+            factor = self._law = factorize_law(pred.H, self.rcond_min)
+        u_law = factor.solve(pred.H, rhs, u_prev)
+        if not math.isfinite(_ddot(u_law, u_law)):  # cannot happen for finite data; guard
+            u_law = u_prev.copy()
+        u = self.limits.apply(u_law, u_prev, self.sample_time)
+        self._sp = spk
         self._u_law = u_law
-        self._apply(u)
+        self._x[self._dA : self._dA + self.s] = u
+        self._u = u
         return u.copy()
 
     def track(self, y: ArrayLike, u_applied: ArrayLike) -> None:
@@ -324,66 +385,56 @@ class MimoApc:
         MeasurementError, DimensionError
             As :meth:`step`; nothing is changed.
         """
-        yk = as_finite_vector(y, self.r, "y")
-        uk = as_finite_vector(u_applied, self.s, "u_applied")
+        yk = _vector(y, self.r, "y")
+        uk = _vector(u_applied, self.s, "u_applied")
         self._observe(yk)
         dsp = self._driver_sp
         if dsp.shape[0] > 1:
             dsp[1:] = dsp[:-1]
         dsp[0] = yk  # the setpoint history tracks the output while not in AUTO
-        self._limited = np.zeros(self.s, dtype=bool)
         self._u_law = uk
-        self._desired = yk
-        self._apply(uk)
+        self._sp = yk
+        self._x[self._dA : self._dA + self.s] = uk
+        self._u = uk
 
     # ------------------------------------------------------------- internals
     def _observe(self, yk: np.ndarray) -> None:
         """Adapt on ``y(k)``, then shift the histories to sample ``k``.
 
         Afterwards ``x = [y(k) .. y(k-na+1) | 0, u(k-1) .. u(k-ma+1) | 1]``: the ``u(k)``
-        slot is zero until :meth:`_apply` fills it, so ``K^(Np) x`` is the free response.
+        slot is zero until the input is known, so ``K^(Np) x`` is the free response.
         """
         x, r, dA = self._x, self.r, self._dA
         est = self._mrls
         if self.offset == "delta":
-            n, dBn = self.n, self.s * self.m
-            dpsi = self._dpsi
-            dpsi[: r * n] = x[: r * n] - x[r : r * (n + 1)]
-            dpsi[r * n :] = x[dA : dA + dBn] - x[dA + self.s : dA + self.s + dBn]
-            est.update(dpsi, yk - x[:r])
+            # psi_delta = T_expand^T x by construction of the expansion matrix
+            est.update(self._expand @ x, yk - x[:r])
         else:
             est.update(x, yk)
         if est.updated:
             self._refresh_model()
         self._sample += 1
-        x[r:dA] = x[: dA - r]
+        if dA > r:
+            x[r:dA] = x[: dA - r]
         x[:r] = yk
         s, dB = self.s, self._dB
-        x[dA + s : dA + dB] = x[dA : dA + dB - s]
+        if dB > s:
+            x[dA + s : dA + dB] = x[dA : dA + dB - s]
         x[dA : dA + s] = 0.0
         dy = self._driver_y
         if dy.shape[0] > 1:
             dy[1:] = dy[:-1]
         dy[0] = yk
 
-    def _apply(self, uk: np.ndarray) -> None:
-        """Record ``u(k)`` as the input applied at sample ``k``."""
-        self._x[self._dA : self._dA + self.s] = uk
-        self._u = uk
-
     def _refresh_model(self) -> None:
         """Rebuild the absolute prediction model and its coefficients from Theta."""
-        if self.offset != "delta":
-            self._predictor.update()  # Theta^T is stored in the predictor's model rows
-        else:
-            theta_t = self._mrls.theta.T
-            r, s, n, m = self.r, self.s, self.n, self.m
-            A = theta_t[:, : r * n].reshape(r, n, r).transpose(1, 0, 2)
-            B = theta_t[:, r * n :].reshape(r, m, s).transpose(1, 0, 2)
-            A_abs, B_abs = incremental_to_absolute(A, B)
-            self._M[:, : self._dA] = A_abs.transpose(1, 0, 2).reshape(r, -1)
-            self._M[:, self._dA :] = B_abs.transpose(1, 0, 2).reshape(r, -1)
-            self._predictor.update(self._M)
+        self._law = None
+        if self.offset == "delta":  # M = Theta^T T_expand + [I 0 ...]: made absolute
+            np.matmul(self._mrls.theta.T, self._expand, out=self._M)
+            self._M[:, : self.r] += self._eye_r
+        self._predictor.update()  # in absolute modes Theta^T is the predictor's model rows
+        if self._first_order:
+            np.subtract(self._predictor.K, self._Kd_diag, out=self._Kd)
 
     # ----------------------------------------------------------- persistence
     def state(self) -> Mapping[str, object]:

@@ -178,9 +178,8 @@ class DriverBlock:
             phi, delta = mdl.horizon_coefficients(self.horizon)
             self.phi[i, : len(phi)] = phi
             self.delta[i, : len(delta)] = delta
-        self._first_order = self.p == 1 and self.q == 1
-        self._phi0 = self.phi[:, 0].copy()
-        self._mu = self.delta[:, 0].copy()
+        self.phi0 = self.phi[:, 0].copy()  # weights of y(k), shape (r,)
+        self.mu = self.delta[:, 0].copy()  # weights of y_sp(k), shape (r,)
 
     @classmethod
     def first_order(
@@ -202,6 +201,6 @@ class DriverBlock:
         sp_hist : ndarray, shape (q, r)
             ``y_sp(k), y_sp(k-1), ...`` newest first.
         """
-        if self._first_order:
-            return self._phi0 * y_hist[0] + self._mu * sp_hist[0]
+        if self.p == 1 and self.q == 1:
+            return self.phi0 * y_hist[0] + self.mu * sp_hist[0]
         return np.einsum("ij,ji->i", self.phi, y_hist) + np.einsum("ij,ji->i", self.delta, sp_hist)

@@ -12,21 +12,23 @@ least-squares problem anchored at the last applied input,
 ``min ||H u - rhs||^2 + lambda^2 ||u - u_prev||^2`` with ``lambda = sigma_max sqrt(rcond_min)``,
 which moves little along directions the model cannot see. When ``H`` is zero or not finite
 the last input is kept. Neither case can return ``inf`` or ``NaN``; the outcome is reported
-in :class:`LawStatus`.
+in :class:`LawStatus`. :func:`factorize_law` does the work that depends on ``H`` only, so
+a controller whose model did not change at a sample reuses it.
 """
 
 from __future__ import annotations
 
 import enum
 import math
+from dataclasses import dataclass
 
 import numpy as np
 from scipy.linalg import blas, lapack
 
-__all__ = ["LawStatus", "solve_law"]
+__all__ = ["LawFactor", "LawStatus", "factorize_law", "solve_law"]
 
 _dgetrf, _dgetri, _dlange = lapack.dgetrf, lapack.dgetri, lapack.dlange
-_dgemv, _ddot = blas.dgemv, blas.ddot
+_dgemv = blas.dgemv
 
 
 class LawStatus(enum.IntEnum):
@@ -40,35 +42,87 @@ class LawStatus(enum.IntEnum):
     """``H`` is zero or not finite: the previous input is kept."""
 
 
-def _damped(
-    H: np.ndarray, rhs: np.ndarray, u_prev: np.ndarray, rcond_min: float
-) -> tuple[np.ndarray, float, LawStatus]:
+@dataclass(frozen=True, eq=False)
+class LawFactor:
+    """A factorisation of ``H`` that solves eq. (28) for any right-hand side.
+
+    ``u = W rhs`` when ``anchored`` is false (an exact square solve), otherwise
+    ``u = u_prev + W (rhs - H u_prev)`` (least squares, minimum move or damped).
+
+    Attributes
+    ----------
+    W : ndarray, shape (s, r)
+    anchored : bool
+    rcond : float
+        Reciprocal condition number of ``H`` (0 when singular).
+    status : LawStatus
+    """
+
+    W: np.ndarray
+    anchored: bool
+    rcond: float
+    status: LawStatus
+
+    def solve(self, H: np.ndarray, rhs: np.ndarray, u_prev: np.ndarray) -> np.ndarray:
+        """Return ``u``, shape ``(s,)``; finite whenever ``rhs`` and ``u_prev`` are."""
+        if not self.anchored:
+            return _dgemv(1.0, self.W, rhs)
+        return u_prev + self.W @ (rhs - H @ u_prev)
+
+
+def _anchored(H: np.ndarray, rcond_min: float) -> LawFactor:
+    r, s = H.shape
     try:
         U, sig, Vt = np.linalg.svd(H, full_matrices=False)
     except np.linalg.LinAlgError:
-        return u_prev.copy(), 0.0, LawStatus.SINGULAR
+        return LawFactor(np.zeros((s, r)), True, 0.0, LawStatus.SINGULAR)
     smax = float(sig[0]) if sig.size else 0.0
     if not (math.isfinite(smax) and smax > 0.0):
-        return u_prev.copy(), 0.0, LawStatus.SINGULAR
+        return LawFactor(np.zeros((s, r)), True, 0.0, LawStatus.SINGULAR)
     rcond = float(sig[-1] / smax)
-    resid = rhs - H @ u_prev
-    if rcond >= rcond_min:  # well conditioned (non-square path): plain pseudo-inverse
-        move = Vt.T @ ((U.T @ resid) / sig)
+    if rcond >= rcond_min:  # well conditioned, non-square: the pseudo-inverse
+        W = (Vt.T / sig) @ U.T
         status = LawStatus.OK
     else:
         lam2 = smax * smax * rcond_min
-        move = Vt.T @ ((U.T @ resid) * (sig / (sig * sig + lam2)))
+        W = (Vt.T * (sig / (sig * sig + lam2))) @ U.T
         status = LawStatus.ILL_CONDITIONED
-    u = u_prev + move
-    if not np.isfinite(u).all():
-        return u_prev.copy(), rcond, LawStatus.SINGULAR
-    return u, rcond, status
+    if not np.isfinite(W).all():
+        return LawFactor(np.zeros((s, r)), True, rcond, LawStatus.SINGULAR)
+    return LawFactor(W, True, rcond, status)
+
+
+def factorize_law(H: np.ndarray, rcond_min: float = 1e-9) -> LawFactor:
+    """Factorise ``H`` once; reuse the result while the model does not change.
+
+    Parameters
+    ----------
+    H : ndarray, shape (r, s)
+        ``H^(Np)``.
+    rcond_min : float
+        Reciprocal condition number below which ``H`` counts as ill-conditioned.
+    """
+    r, s = H.shape
+    if r != s:
+        return _anchored(H, rcond_min)
+    lu, piv, info = _dgetrf(H)
+    if info != 0:  # exactly singular pivot (or NaN)
+        return _anchored(H, rcond_min)
+    inv, info = _dgetri(lu, piv)
+    if info != 0:
+        return _anchored(H, rcond_min)
+    # Exact 1-norm condition number from the explicit inverse (cheaper than gecon here).
+    denom = _dlange("1", H) * _dlange("1", inv)
+    rcond = 1.0 / denom if denom > 0.0 else 0.0
+    if not rcond >= rcond_min:  # also catches NaN
+        return _anchored(H, rcond_min)
+    return LawFactor(inv, False, rcond, LawStatus.OK)
 
 
 def solve_law(
     H: np.ndarray, rhs: np.ndarray, u_prev: np.ndarray, rcond_min: float = 1e-9
 ) -> tuple[np.ndarray, float, LawStatus]:
-    """Solve eq. (28) for ``u``.
+    """Solve eq. (28) for ``u`` (factorise and solve in one call).
 
     Parameters
     ----------
@@ -84,27 +138,14 @@ def solve_law(
     Returns
     -------
     u : ndarray, shape (s,)
-        Always finite.
+        Always finite for finite ``rhs`` and ``u_prev``.
     rcond : float
-        Reciprocal condition number of ``H`` (1-norm estimate for square ``H``, else
+        Reciprocal condition number of ``H`` (exact 1-norm value for square ``H``, else
         ``sigma_min / sigma_max``); 0 when singular.
     status : LawStatus
     """
-    r, s = H.shape
-    if r != s:
-        return _damped(H, rhs, u_prev, rcond_min)
-    lu, piv, info = _dgetrf(H)
-    if info != 0:  # exactly singular pivot (or NaN)
-        return _damped(H, rhs, u_prev, rcond_min)
-    inv, info = _dgetri(lu, piv)
-    if info != 0:
-        return _damped(H, rhs, u_prev, rcond_min)
-    # Exact 1-norm condition number from the explicit inverse (cheaper than gecon here).
-    denom = _dlange("1", H) * _dlange("1", inv)
-    rcond = 1.0 / denom if denom > 0.0 else 0.0
-    if not rcond >= rcond_min:  # also catches NaN
-        return _damped(H, rhs, u_prev, rcond_min)
-    u = _dgemv(1.0, inv, rhs)
-    if not math.isfinite(_ddot(u, u)):
-        return _damped(H, rhs, u_prev, rcond_min)
-    return u, rcond, LawStatus.OK
+    factor = factorize_law(H, rcond_min)
+    u = factor.solve(H, rhs, u_prev)
+    if not np.isfinite(u).all():
+        return u_prev.copy(), factor.rcond, LawStatus.SINGULAR
+    return u, factor.rcond, factor.status

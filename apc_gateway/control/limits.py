@@ -53,9 +53,7 @@ class ActuatorLimits:
         """No limits on ``size`` inputs."""
         return cls(-np.inf, np.inf, np.inf, size)
 
-    def apply(
-        self, u: np.ndarray, u_prev: np.ndarray, sample_time: float
-    ) -> tuple[np.ndarray, np.ndarray]:
+    def apply(self, u: np.ndarray, u_prev: np.ndarray, sample_time: float) -> np.ndarray:
         """Limit ``u`` given the previous applied input.
 
         The rate limit is applied first, the absolute range last, so the result is
@@ -72,17 +70,15 @@ class ActuatorLimits:
 
         Returns
         -------
-        u_limited : ndarray, shape (s,)
-        limited : ndarray of bool, shape (s,)
-            Where the request was changed.
+        ndarray, shape (s,)
+            The limited input (a new array); compare with ``u`` to see what was changed.
         """
         if self._has_rate:
             step = self.rate_max * sample_time
             out = np.minimum(np.maximum(u, u_prev - step), u_prev + step)
         else:
             out = u
-        out = np.minimum(np.maximum(out, self.u_min), self.u_max)
-        return out, out != u
+        return np.minimum(np.maximum(out, self.u_min), self.u_max)
 
     def clip(self, u: np.ndarray) -> np.ndarray:
         """Clip ``u`` to the absolute range only, shape ``(s,)``."""

@@ -1,0 +1,3 @@
+"""Benchmarks (commands that print figures, never tests)."""
+
+__all__: list[str] = []

@@ -1,0 +1,128 @@
+"""Run a controller against a plant model and score the run."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from apc_gateway.control import MimoApc, iae, ise, itae, overshoot
+from plant_emulators.models.base import PlantModel
+
+__all__ = ["ClosedLoopResult", "OutputIndices", "run_closed_loop", "summarize"]
+
+
+@dataclass(frozen=True)
+class ClosedLoopResult:
+    """Trajectories of a closed-loop run.
+
+    Attributes
+    ----------
+    t : ndarray, shape (N,)
+        Sample times in seconds (the measurement at ``t[k]`` is ``y[k]``).
+    y, ysp : ndarray, shape (N, r)
+        Measured outputs and setpoints.
+    u : ndarray, shape (N, s)
+        Inputs applied from ``t[k]`` to ``t[k+1]``.
+    prediction_error : ndarray, shape (N, r)
+        The controller's a-priori one-step prediction error.
+    resets : int
+        Covariance resets during the run.
+    sample_time : float
+        Seconds.
+    output_names, input_names : tuple of str
+    """
+
+    t: np.ndarray
+    y: np.ndarray
+    ysp: np.ndarray
+    u: np.ndarray
+    prediction_error: np.ndarray
+    resets: int
+    sample_time: float
+    output_names: tuple[str, ...]
+    input_names: tuple[str, ...]
+
+
+def run_closed_loop(
+    controller: MimoApc, plant: PlantModel, setpoints: np.ndarray
+) -> ClosedLoopResult:
+    """Run ``u = controller.step(y, ysp); y = plant.step(u, T)`` over a setpoint schedule.
+
+    Parameters
+    ----------
+    controller : MimoApc
+    plant : PlantModel
+        Its ``step(u, dt)`` is called with ``dt = controller.sample_time``.
+    setpoints : ndarray, shape (N, r)
+        Setpoint of each sample.
+    """
+    T = controller.sample_time
+    N = setpoints.shape[0]
+    y_log = np.empty((N, controller.r))
+    u_log = np.empty((N, controller.s))
+    e_log = np.empty((N, controller.r))
+    y = plant.outputs()
+    resets0 = controller.diagnostics.resets
+    for k in range(N):
+        y_log[k] = y
+        u = controller.step(y, setpoints[k])
+        e_log[k] = controller.estimator.last_error
+        u_log[k] = u
+        y = plant.step(u, T)
+    return ClosedLoopResult(
+        t=T * np.arange(N),
+        y=y_log,
+        ysp=np.array(setpoints, dtype=float),
+        u=u_log,
+        prediction_error=e_log,
+        resets=controller.diagnostics.resets - resets0,
+        sample_time=T,
+        output_names=tuple(plant.output_names),
+        input_names=tuple(plant.input_names),
+    )
+
+
+@dataclass(frozen=True)
+class OutputIndices:
+    """Performance of one output over a whole run.
+
+    ISE/IAE/ITAE are ``T sum`` over the run (t from 0), overshoot is the largest of the
+    setpoint steps (in % of each step), final_error is ``|y - ysp|`` at the last sample.
+    """
+
+    name: str
+    ise: float
+    iae: float
+    itae: float
+    overshoot_pct: float
+    final_error: float
+
+
+def summarize(result: ClosedLoopResult) -> list[OutputIndices]:
+    """Compute the indices of every output of a run."""
+    T = result.sample_time
+    ise_v = ise(result.y, result.ysp, T)
+    iae_v = iae(result.y, result.ysp, T)
+    itae_v = itae(result.y, result.ysp, T)
+    out = []
+    for i, name in enumerate(result.output_names):
+        sp = result.ysp[:, i]
+        changes = np.flatnonzero(np.diff(sp)) + 1
+        bounds = [0, *changes.tolist(), sp.size]
+        worst = 0.0
+        for a, b in zip(bounds[:-1], bounds[1:], strict=True):
+            start = result.y[a, i]
+            if abs(sp[a] - start) > 1e-9:
+                worst = max(worst, overshoot(result.y[a:b, i], start, sp[a]))
+        out.append(
+            OutputIndices(
+                name=name,
+                ise=float(ise_v[i]),
+                iae=float(iae_v[i]),
+                itae=float(itae_v[i]),
+                overshoot_pct=worst,
+                final_error=float(abs(result.y[-1, i] - sp[-1])),
+            )
+        )
+    return out
