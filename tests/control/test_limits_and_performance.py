@@ -16,11 +16,11 @@ from apc_gateway.control import (
 
 def test_rate_then_range():
     lim = ActuatorLimits([0.0, -1.0], [10.0, 1.0], rate_max=[1.0, np.inf], size=2)
-    u, limited = lim.apply(np.array([5.0, 3.0]), np.array([2.0, 0.0]), 0.5)
+    u = lim.apply(np.array([5.0, 3.0]), np.array([2.0, 0.0]), 0.5)
     np.testing.assert_array_equal(u, [2.5, 1.0])
-    np.testing.assert_array_equal(limited, [True, True])
+
     # a previous input outside the range (manual value) still gives an in-range result
-    u, _ = lim.apply(np.array([12.0, 0.0]), np.array([11.0, 0.0]), 0.5)
+    u = lim.apply(np.array([12.0, 0.0]), np.array([11.0, 0.0]), 0.5)
     assert u[0] == 10.0
 
 
