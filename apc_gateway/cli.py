@@ -91,9 +91,8 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
                 f"  T = {result.sample_time:g} s, {len(result.t)} samples, "
                 f"covariance resets {result.resets}; indices are T*sum over the whole run"
             )
-            print(
-                f"  {'output':8s} {'ISE':>10s} {'IAE':>10s} {'ITAE':>11s} {'overshoot %':>12s} {'final |e|':>10s}"
-            )
+            head = ("output", "ISE", "IAE", "ITAE", "overshoot %", "final |e|")
+            print("  {:8s} {:>10s} {:>10s} {:>11s} {:>12s} {:>10s}".format(*head))
             for row in rows:
                 print(
                     f"  {row.name:8s} {row.ise:10.4f} {row.iae:10.4f} {row.itae:11.3f} "
@@ -113,9 +112,8 @@ def _cmd_bench_controller(args: argparse.Namespace) -> int:
         return 0
     print("One full adaptive MIMO-APC step (MRLS + supervision, E/G/H, driver, law, limits),")
     print("closed loop, median over the timed samples (first 10 % dropped as warm-up).")
-    print(
-        f"{'case':30s} {'APC us':>8s} {'APC p90':>8s} {'MPC us':>8s} {'MPC public':>10s} {'APC/MPC':>8s}"
-    )
+    head = ("case", "APC us", "APC p90", "MPC us", "MPC public", "APC/MPC")
+    print("{:34s} {:>8s} {:>8s} {:>8s} {:>10s} {:>8s}".format(*head))
     for c in results:
         mpc = "-" if c.mpc_step_us_median is None else f"{c.mpc_step_us_median:8.2f}"
         pub = (
@@ -124,9 +122,8 @@ def _cmd_bench_controller(args: argparse.Namespace) -> int:
             else f"{c.mpc_public_api_step_us_median:10.2f}"
         )
         ratio = "-" if c.ratio is None else f"{c.ratio:8.3f}"
-        print(
-            f"{c.name:30s} {c.apc_step_us_median:8.2f} {c.apc_step_us_p90:8.2f} {mpc:>8s} {pub:>10s} {ratio:>8s}"
-        )
+        apc, p90 = c.apc_step_us_median, c.apc_step_us_p90
+        print(f"{c.name:34s} {apc:8.2f} {p90:8.2f} {mpc:>8s} {pub:>10s} {ratio:>8s}")
     print("MPC: condensed QP, horizon 10, same box, OSQP warm-started; 'MPC us' drives OSQP's")
     print("compiled solver directly, 'MPC public' goes through osqp's public API; the ratio is")
     print("against the faster one.")

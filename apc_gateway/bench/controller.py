@@ -7,8 +7,9 @@ setpoint changes, so the estimator, the law and the limits all work as in servic
 
 The drone is timed twice: adaptive (the benchmark's subject) and with the paper's fixed
 model, where the law's factorisation of ``H`` is reused. The same run times a reference
-linear MPC in alternating blocks of samples: a condensed QP over horizon 10 with the same input box, solved by OSQP and
-warm-started (:class:`apc_gateway.baselines.CondensedMpc`), once driving OSQP's compiled
+linear MPC in alternating blocks of samples: a condensed QP over horizon 10 with the same
+input box, solved by OSQP and warm-started
+(:class:`apc_gateway.baselines.CondensedMpc`), once driving OSQP's compiled
 solver directly (the fastest way we found) and once through OSQP's public API. The ratio
 APC/MPC is against the faster of the two.
 """

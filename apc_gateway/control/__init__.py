@@ -15,8 +15,8 @@ Typical use::
 from .arx import ArxModel, incremental_to_absolute
 from .controller import ControllerDiagnostics, MimoApc, OffsetMode
 from .driver import DriverBlock, ReferenceModel
-from .identify import fit_arx
 from .errors import ControlError, DimensionError, MeasurementError, ParameterError
+from .identify import fit_arx
 from .law import LawFactor, LawStatus, factorize_law, solve_law
 from .limits import ActuatorLimits
 from .mrls import AdaptationEvent, AdaptationSettings, Mrls
@@ -42,9 +42,9 @@ __all__ = [
     "ParameterError",
     "PredictionCoefficients",
     "ReferenceModel",
-    "iae",
     "factorize_law",
     "fit_arx",
+    "iae",
     "incremental_to_absolute",
     "ise",
     "itae",

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass
 
 import numpy as np
@@ -111,7 +112,7 @@ def summarize(result: ClosedLoopResult) -> list[OutputIndices]:
         changes = np.flatnonzero(np.diff(sp)) + 1
         bounds = [0, *changes.tolist(), sp.size]
         worst = 0.0
-        for a, b in zip(bounds[:-1], bounds[1:], strict=True):
+        for a, b in itertools.pairwise(bounds):
             start = result.y[a, i]
             if abs(sp[a] - start) > 1e-9:
                 worst = max(worst, overshoot(result.y[a:b, i], start, sp[a]))
