@@ -142,7 +142,8 @@ class MimoApc:
     ----------
     model : ArxModel
         Prior model (absolute ARX, or the increments model when ``offset="delta"``); its
-        constant term, if any, is ignored unless ``offset="bias"``.
+        constant term, if any, is used only with ``offset="bias"`` (without one, the
+        bias starts where the prior model is at rest at ``(y0, u0)``).
     horizon : int
         Prediction horizon ``Np >= 1``.
     sample_time : float
@@ -176,7 +177,7 @@ class MimoApc:
         offset: OffsetMode = "none",
         y0: ArrayLike | None = None,
         u0: ArrayLike | None = None,
-        rcond_min: float = 1e-9,
+        rcond_min: float = 1e-6,
     ) -> None:
         if offset not in ("none", "bias", "delta"):
             raise ParameterError(f"offset must be 'none', 'bias' or 'delta', got {offset!r}")
@@ -216,7 +217,13 @@ class MimoApc:
 
         theta0 = model.to_theta()[: r * n + s * m]
         if bias:
-            c0 = y_init - model.A.sum(axis=0) @ y_init - model.B.sum(axis=0) @ u_init
+            # The model's own constant term if it has one (e.g. fit_arx(bias=True)), else
+            # the one that puts the prior model at rest at the operating point (y0, u0).
+            c0 = (
+                model.c
+                if model.c is not None
+                else y_init - model.A.sum(axis=0) @ y_init - model.B.sum(axis=0) @ u_init
+            )
             theta0 = np.vstack([theta0, c0])
         self._settings = adaptation
         # In absolute modes the estimator updates the predictor's model rows in place.
@@ -235,6 +242,9 @@ class MimoApc:
         self._sample = 0
         self._law: LawFactor | None = None
         self._sp = y_init.copy()
+        self._bumpless_total = 0
+        self._bumpless_left = 0
+        self._bumpless_offset: np.ndarray | None = None
         # First-order driver folded into the free response (see step).
         self._first_order = driver.p == 1 and driver.q == 1
         self._mu = driver.mu
@@ -298,7 +308,9 @@ class MimoApc:
             adapted=est.updated,
             h_rcond=float(law.rcond),
             law_status=law.status.name.lower(),
-            limited=tuple(bool(a != b) for a, b in zip(self._u, self._u_law, strict=True)),
+            limited=tuple(bool(a != b) for a, b in zip(self._u, self._u_law, strict=True))
+            if not self._bumpless_total
+            else tuple(False for _ in range(self.s)),
             desired=tuple(float(v) for v in self.desired()),
             u_law=tuple(float(v) for v in self._u_law),
         )
@@ -321,7 +333,7 @@ class MimoApc:
         self._mrls.reset_covariance("request")
 
     # --------------------------------------------------------------- samples
-    def step(self, y: ArrayLike, ysp: ArrayLike) -> np.ndarray:
+    def step(self, y: ArrayLike, ysp: ArrayLike, *, adapt: bool = True) -> np.ndarray:
         """Run one sample in automatic mode and return the input to apply.
 
         Parameters
@@ -330,6 +342,9 @@ class MimoApc:
             Measured outputs ``y(k)``.
         ysp : array_like, shape (r,)
             Setpoints ``y_sp(k)``.
+        adapt : bool
+            ``False`` skips the estimator update at this sample (e.g. while the histories
+            refill after a gap in the data); the prediction error is still computed.
 
         Returns
         -------
@@ -345,7 +360,7 @@ class MimoApc:
         """
         yk = _vector(y, self.r, "y")
         spk = _vector(ysp, self.r, "ysp")
-        self._observe(yk)
+        self._observe(yk, adapt)
         pred = self._predictor
         if self._first_order:
             # rhs = phi y(k) + mu ysp - K x = mu ysp - (K - [diag(phi) 0]) x, one BLAS call
@@ -363,14 +378,37 @@ class MimoApc:
         u_law = factor.solve(pred.H, rhs, u_prev)
         if not math.isfinite(_ddot(u_law, u_law)):  # cannot happen for finite data; guard
             u_law = u_prev.copy()
+        self._u_law = u_law
+        if self._bumpless_total:
+            u_law = self._bumpless(u_law, u_prev)
         u = self.limits.apply(u_law, u_prev, self.sample_time)
         self._sp = spk
-        self._u_law = u_law
         self._x[self._dA : self._dA + self.s] = u
         self._u = u
         return u.copy()
 
-    def track(self, y: ArrayLike, u_applied: ArrayLike) -> None:
+    def begin_bumpless_transfer(self, samples: int) -> None:
+        """Make the switch to automatic bumpless.
+
+        At the next :meth:`step` the law's output is offset so that the input equals the
+        last applied one (no step at the switch); the offset then fades out linearly over
+        ``samples`` samples. Call it when the loop enters AUTO from MANUAL or HOLD.
+        """
+        self._bumpless_total = positive_int(samples, "samples")
+        self._bumpless_left = self._bumpless_total
+        self._bumpless_offset = None
+
+    def _bumpless(self, u_law: np.ndarray, u_prev: np.ndarray) -> np.ndarray:
+        if self._bumpless_offset is None:
+            self._bumpless_offset = u_prev - u_law
+        weight = self._bumpless_left / self._bumpless_total
+        self._bumpless_left -= 1
+        out = u_law + weight * self._bumpless_offset
+        if self._bumpless_left <= 0:
+            self._bumpless_total = 0
+        return out
+
+    def track(self, y: ArrayLike, u_applied: ArrayLike, *, adapt: bool = True) -> None:
         """Run one sample in manual/hold mode: learn from the input the plant really got.
 
         Parameters
@@ -379,6 +417,8 @@ class MimoApc:
             Measured outputs ``y(k)``.
         u_applied : array_like, shape (s,)
             The input applied at this sample (operator's value, safe output, ...).
+        adapt : bool
+            As for :meth:`step`.
 
         Raises
         ------
@@ -387,7 +427,8 @@ class MimoApc:
         """
         yk = _vector(y, self.r, "y")
         uk = _vector(u_applied, self.s, "u_applied")
-        self._observe(yk)
+        self._bumpless_total = 0  # a transfer only starts with the first automatic sample
+        self._observe(yk, adapt)
         dsp = self._driver_sp
         if dsp.shape[0] > 1:
             dsp[1:] = dsp[:-1]
@@ -398,7 +439,7 @@ class MimoApc:
         self._u = uk
 
     # ------------------------------------------------------------- internals
-    def _observe(self, yk: np.ndarray) -> None:
+    def _observe(self, yk: np.ndarray, adapt: bool) -> None:
         """Adapt on ``y(k)``, then shift the histories to sample ``k``.
 
         Afterwards ``x = [y(k) .. y(k-na+1) | 0, u(k-1) .. u(k-ma+1) | 1]``: the ``u(k)``
@@ -407,10 +448,10 @@ class MimoApc:
         x, r, dA = self._x, self.r, self._dA
         est = self._mrls
         if self.offset == "delta":
-            # psi_delta = T_expand^T x by construction of the expansion matrix
-            est.update(self._expand @ x, yk - x[:r])
+            # psi_delta = T_expand x by construction of the expansion matrix
+            est.update(self._expand @ x, yk - x[:r], adapt=adapt)
         else:
-            est.update(x, yk)
+            est.update(x, yk, adapt=adapt)
         if est.updated:
             self._refresh_model()
         self._sample += 1
@@ -447,6 +488,11 @@ class MimoApc:
             "driver_sp": self._driver_sp.copy(),
             "u": self._u.copy(),
             "sample": self._sample,
+            "bumpless": {
+                "total": self._bumpless_total,
+                "left": self._bumpless_left,
+                "offset": None if self._bumpless_offset is None else self._bumpless_offset.copy(),
+            },
         }
 
     def structure(self) -> dict[str, object]:
@@ -461,6 +507,25 @@ class MimoApc:
             "driver_p": self.driver.p,
             "driver_q": self.driver.q,
         }
+
+    def reset_history(self, y0: ArrayLike, u0: ArrayLike) -> None:
+        """Refill every history with a constant operating point (after a restart or gap).
+
+        Parameters
+        ----------
+        y0 : array_like, shape (r,)
+        u0 : array_like, shape (s,)
+        """
+        yk = as_finite_vector(y0, self.r, "y0")
+        uk = as_finite_vector(u0, self.s, "u0")
+        self._x[: self._dA] = np.tile(yk, self._na)
+        self._x[self._dA : self._dA + self._dB] = np.tile(uk, self._ma)
+        self._driver_y[:] = yk
+        self._driver_sp[:] = yk
+        self._sp = yk
+        self._u = uk
+        self._u_law = uk
+        self._bumpless_total = 0
 
     def restore(self, state: Mapping[str, object]) -> None:
         """Restore a state from :meth:`state`.
@@ -485,4 +550,9 @@ class MimoApc:
         for key, arr in arrays.items():
             setattr(self, "_" + key, arr)
         self._sample = int(state["sample"])  # type: ignore[call-overload]
+        bump = state.get("bumpless") or {}
+        self._bumpless_total = int(bump.get("total", 0))  # type: ignore[union-attr]
+        self._bumpless_left = int(bump.get("left", 0))  # type: ignore[union-attr]
+        offset = bump.get("offset")  # type: ignore[union-attr]
+        self._bumpless_offset = None if offset is None else np.array(offset, dtype=float)
         self._refresh_model()

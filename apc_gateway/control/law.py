@@ -9,8 +9,11 @@
 
 When the reciprocal condition number is below ``rcond_min`` the law is solved as a damped
 least-squares problem anchored at the last applied input,
-``min ||H u - rhs||^2 + lambda^2 ||u - u_prev||^2`` with ``lambda = sigma_max sqrt(rcond_min)``,
-which moves little along directions the model cannot see. When ``H`` is zero or not finite
+``min ||H u - rhs||^2 + lambda^2 ||u - u_prev||^2`` with ``lambda = sigma_max rcond_min``,
+which moves little along directions the model cannot see; at the threshold the weakest
+direction keeps half of its exact gain, so the law does not jump when an adapting model
+crosses it. (The square path measures ``rcond`` in the 1-norm, the damped and non-square
+paths as ``sigma_min / sigma_max``.) When ``H`` is zero or not finite
 the last input is kept. Neither case can return ``inf`` or ``NaN``; the outcome is reported
 in :class:`LawStatus`. :func:`factorize_law` does the work that depends on ``H`` only, so
 a controller whose model did not change at a sample reuses it.
@@ -65,6 +68,8 @@ class LawFactor:
 
     def solve(self, H: np.ndarray, rhs: np.ndarray, u_prev: np.ndarray) -> np.ndarray:
         """Return ``u``, shape ``(s,)``; finite whenever ``rhs`` and ``u_prev`` are."""
+        if self.status is LawStatus.SINGULAR:
+            return u_prev.copy()
         if not self.anchored:
             return _dgemv(1.0, self.W, rhs)
         return u_prev + self.W @ (rhs - H @ u_prev)
@@ -72,27 +77,33 @@ class LawFactor:
 
 def _anchored(H: np.ndarray, rcond_min: float) -> LawFactor:
     r, s = H.shape
+    if not np.isfinite(H).all():
+        return LawFactor(np.zeros((s, r)), True, 0.0, LawStatus.SINGULAR)
     try:
-        U, sig, Vt = np.linalg.svd(H, full_matrices=False)
+        with np.errstate(all="ignore"):
+            U, sig, Vt = np.linalg.svd(H, full_matrices=False)
     except np.linalg.LinAlgError:
         return LawFactor(np.zeros((s, r)), True, 0.0, LawStatus.SINGULAR)
     smax = float(sig[0]) if sig.size else 0.0
     if not (math.isfinite(smax) and smax > 0.0):
         return LawFactor(np.zeros((s, r)), True, 0.0, LawStatus.SINGULAR)
     rcond = float(sig[-1] / smax)
-    if rcond >= rcond_min:  # well conditioned, non-square: the pseudo-inverse
-        W = (Vt.T / sig) @ U.T
-        status = LawStatus.OK
-    else:
-        lam2 = smax * smax * rcond_min
-        W = (Vt.T * (sig / (sig * sig + lam2))) @ U.T
-        status = LawStatus.ILL_CONDITIONED
+    with np.errstate(all="ignore"):
+        if rcond >= rcond_min:  # well conditioned, non-square: the pseudo-inverse
+            W = (Vt.T / sig) @ U.T
+            status = LawStatus.OK
+        else:
+            # lambda = sigma_max rcond_min: at the threshold the weakest direction keeps
+            # half its gain (no jump of 1/rcond_min between two nearly equal models).
+            lam2 = (smax * rcond_min) ** 2
+            W = (Vt.T * (sig / (sig * sig + lam2))) @ U.T
+            status = LawStatus.ILL_CONDITIONED
     if not np.isfinite(W).all():
         return LawFactor(np.zeros((s, r)), True, rcond, LawStatus.SINGULAR)
     return LawFactor(W, True, rcond, status)
 
 
-def factorize_law(H: np.ndarray, rcond_min: float = 1e-9) -> LawFactor:
+def factorize_law(H: np.ndarray, rcond_min: float = 1e-6) -> LawFactor:
     """Factorise ``H`` once; reuse the result while the model does not change.
 
     Parameters
@@ -120,7 +131,7 @@ def factorize_law(H: np.ndarray, rcond_min: float = 1e-9) -> LawFactor:
 
 
 def solve_law(
-    H: np.ndarray, rhs: np.ndarray, u_prev: np.ndarray, rcond_min: float = 1e-9
+    H: np.ndarray, rhs: np.ndarray, u_prev: np.ndarray, rcond_min: float = 1e-6
 ) -> tuple[np.ndarray, float, LawStatus]:
     """Solve eq. (28) for ``u`` (factorise and solve in one call).
 

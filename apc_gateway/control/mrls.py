@@ -16,13 +16,18 @@ Supervision, evaluated every sample in this order:
 
 1. **Covariance reset**: when ``|e_i| > reset_threshold_i`` for any output, ``P`` is reset
    to ``P0`` (fast re-adaptation after a plant change); a hold-off of ``reset_holdoff``
-   samples keeps one long transient from resetting every sample.
-2. **Freeze** and **dead zone**: no update when adaptation is frozen or when every
-   ``|e_i| <= dead_zone_i`` (noise must not drive the estimate).
+   samples keeps one long transient from resetting every sample. The sample that
+   triggers the reset is not fitted (it may be an outlier); adaptation restarts with the
+   next one.
+2. **Freeze** and **dead zone**: no supervision and no update while adaptation is frozen
+   (or the caller passes ``adapt=False``); no update when every ``|e_i| <= dead_zone_i``
+   (noise must not drive the estimate).
 3. **Trace bound**: with ``gamma < 1`` and poor excitation ``P`` grows as ``gamma^-k``
    (covariance wind-up); ``P`` is scaled down whenever ``trace(P) > trace_max``.
-4. **Numerical guard**: a non-positive or non-finite denominator, or (checked every 64
-   updates) a non-finite ``P`` or a non-positive diagonal, resets ``P``.
+4. **Numerical guard**: ``psi^T P psi < 0`` (``P`` lost definiteness through rounding,
+   which the covariance form of RLS can do on badly scaled data), a non-finite
+   denominator, or (a Cholesky test every 64 updates) a ``P`` that is not positive
+   definite resets ``P``.
 
 Every reset and every engagement of the trace bound is counted and recorded as an
 :class:`AdaptationEvent` with its cause.
@@ -36,7 +41,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import ArrayLike
-from scipy.linalg import blas
+from scipy.linalg import blas, lapack
 
 from ._checks import broadcast_vector, positive_int
 from .errors import DimensionError, ParameterError
@@ -46,6 +51,7 @@ __all__ = ["AdaptationEvent", "AdaptationSettings", "Mrls"]
 _CHECK_EVERY = 64
 _dsymv, _dger, _dsyr, _dgemv = blas.dsymv, blas.dger, blas.dsyr, blas.dgemv
 _ddot, _idamax = blas.ddot, blas.idamax
+_dpotrf = lapack.dpotrf
 
 
 @dataclass(frozen=True)
@@ -111,6 +117,14 @@ class AdaptationEvent:
     kind: str
     cause: str
     value: float
+
+
+def _positive_definite(Q: np.ndarray) -> bool:
+    """Cholesky test of the upper triangle of ``Q`` (finite and positive definite)."""
+    if not np.isfinite(np.triu(Q)).all():
+        return False
+    _, info = _dpotrf(Q, lower=0, clean=0, overwrite_a=0)
+    return info == 0
 
 
 class Mrls:
@@ -208,7 +222,7 @@ class Mrls:
         return out
 
     # ----------------------------------------------------------------- update
-    def update(self, psi: np.ndarray, y: np.ndarray) -> np.ndarray:
+    def update(self, psi: np.ndarray, y: np.ndarray, *, adapt: bool = True) -> np.ndarray:
         """Run one supervised MRLS step.
 
         Parameters
@@ -217,6 +231,9 @@ class Mrls:
             Regressor ``psi_k``.
         y : ndarray, shape (r,)
             Measured target ``y_k``.
+        adapt : bool
+            ``False`` only computes the prediction error: no supervision, no update (as
+            when frozen).
 
         Returns
         -------
@@ -231,19 +248,25 @@ class Mrls:
         e = _dgemv(-1.0, self.theta, psi, beta=1.0, y=y, trans=1)  # y - Theta^T psi (new)
         self.last_error = e
         self.updated = False
+        if self.frozen or not adapt:
+            return e
         inv_thr = self._inv_threshold
         if inv_thr is not None and self.samples - self._last_reset > self.settings.reset_holdoff:
             w = e * inv_thr
             ratio = abs(float(w[_idamax(w)]))
             if ratio > 1.0:
+                # The sample that reveals the change (or an outlier) is not fitted: the
+                # reset covariance adapts from the next, consistent, samples.
                 self.reset_covariance("prediction_error", ratio)
-        if self.frozen or (self._use_dead_zone and (np.abs(e) <= self._dead_zone).all()):
+                return e
+        if self._use_dead_zone and (np.abs(e) <= self._dead_zone).all():
             return e
         Q, sigma = self._Q, self._sigma
         q = _dsymv(1.0, Q, psi)  # Q psi
-        denom = self.gamma + sigma * _ddot(psi, q)
-        if not (math.isfinite(denom) and denom > 0.0):
-            self.reset_covariance("numerical", denom if math.isfinite(denom) else 0.0)
+        quad = _ddot(psi, q)
+        denom = self.gamma + sigma * quad
+        if not (math.isfinite(denom) and quad >= 0.0):  # psi^T P psi < 0: P lost definiteness
+            self.reset_covariance("numerical", quad if math.isfinite(quad) else 0.0)
             return e
         alpha = sigma / denom  # L = alpha q
         _dger(alpha, q, e, a=self.theta, overwrite_a=1)  # (37)
@@ -272,26 +295,27 @@ class Mrls:
         return e
 
     def _check(self, sigma: float) -> float:
-        """Fold ``sigma`` into ``Q``, re-sync the trace, reset if ``P`` went bad."""
+        """Fold ``sigma`` into ``Q``, re-sync the trace, reset if ``P`` is not positive definite."""
         Q = self._Q
         Q *= sigma
-        diag = np.diag(Q)
-        if not (np.isfinite(np.triu(Q)).all() and (diag > 0.0).all()):
+        if not _positive_definite(Q):
             self.reset_covariance("numerical", 0.0)
             return self._sigma
-        self._trace_q = float(diag.sum())
+        self._trace_q = float(np.trace(Q))
         return 1.0
 
     # ---------------------------------------------------------- persistence
     def state(self) -> dict[str, np.ndarray | int | float | bool]:
         """Return the estimator state (copies) for persistence."""
         return {
-            "theta": np.ascontiguousarray(self.theta),
+            "theta": np.array(self.theta, order="C", copy=True),
             "P": self.P,
             "samples": self.samples,
             "updates": self.updates,
             "resets": self.resets,
             "trace_bound_count": self.trace_bound_count,
+            "samples_since_reset": min(self.samples - self._last_reset, 10**9),
+            "trace_bounded": self.trace_bounded,
         }
 
     def restore(self, state: dict[str, np.ndarray | int | float | bool]) -> None:
@@ -305,11 +329,14 @@ class Mrls:
             )
         if not (np.isfinite(theta).all() and np.isfinite(P).all()):
             raise ParameterError("stored estimator state is not finite")
-        if not np.allclose(P, P.T, rtol=1e-9, atol=0.0) or not (np.diag(P) > 0).all():
-            raise ParameterError("stored covariance is not symmetric positive")
+        if not np.allclose(P, P.T, rtol=1e-9, atol=0.0) or not _positive_definite(P):
+            raise ParameterError("stored covariance is not symmetric positive definite")
         self.theta[:] = theta
         self._Q = P
         self._sigma = 1.0
         self._trace_q = float(np.trace(P))
         for key in ("samples", "updates", "resets", "trace_bound_count"):
             setattr(self, key, int(state[key]))  # type: ignore[arg-type]
+        gap = int(state.get("samples_since_reset", 10**9))  # type: ignore[call-overload]
+        self._last_reset = self.samples - max(gap, 0)
+        self.trace_bounded = bool(state.get("trace_bounded", False))

@@ -229,3 +229,51 @@ def test_restore_refuses_another_structure():
     state["structure"] = {**state["structure"], "horizon": 5}
     with pytest.raises(DimensionError, match="stored controller structure"):
         ctrl.restore(state)
+
+
+def test_bumpless_transfer_from_manual_to_auto(rng):
+    model = random_stable_arx(rng, 2, 2, 2, 2)
+    ctrl = MimoApc(
+        model,
+        horizon=4,
+        sample_time=1.0,
+        driver=DriverBlock.first_order(2.0, 1.0, 4, outputs=2),
+        limits=ActuatorLimits(-10.0, 10.0, size=2),
+    )
+    yh, uh = np.zeros((2, 2)), np.zeros((2, 2))
+    u_manual = np.array([0.7, -0.4])
+    for _ in range(5):  # manual, with the plant still moving
+        y = model.predict_one(yh, uh)
+        ctrl.track(y, u_manual)
+        yh, uh = np.vstack([y, yh[:-1]]), np.vstack([u_manual, uh[:-1]])
+    ysp = np.array([2.0, 1.0])
+    y = model.predict_one(yh, uh)
+    reference = MimoApc(
+        model, horizon=4, sample_time=1.0, driver=DriverBlock.first_order(2.0, 1.0, 4, outputs=2)
+    )
+    reference.restore(ctrl.state())
+    jump = np.max(np.abs(reference.step(y, ysp) - u_manual))
+    assert jump > 0.1  # without the transfer the first automatic input would step
+    ctrl.begin_bumpless_transfer(10)
+    u = ctrl.step(y, ysp)
+    np.testing.assert_allclose(u, u_manual, rtol=0, atol=1e-12)  # no step at the switch
+    us = [u]
+    for _ in range(40):
+        yh, uh = np.vstack([y, yh[:-1]]), np.vstack([us[-1], uh[:-1]])
+        y = model.predict_one(yh, uh)
+        us.append(ctrl.step(y, ysp))
+    moves = np.abs(np.diff(np.array(us), axis=0))
+    assert moves[:10].max() < jump  # the offset fades in smaller moves
+    np.testing.assert_allclose(y, ysp, atol=1e-3)  # and tracking is unchanged afterwards
+
+
+def test_bias_mode_keeps_the_prior_models_constant_term():
+    model = ArxModel([[[0.9]]], [[[0.5]]], c=[3.0])  # at rest y = 30 at u = 0
+    ctrl = MimoApc(
+        model,
+        horizon=2,
+        sample_time=1.0,
+        offset="bias",
+        driver=DriverBlock.first_order(1.0, 1.0, 2, outputs=1),
+    )
+    assert ctrl.estimator.theta[-1, 0] == pytest.approx(3.0)

@@ -76,14 +76,37 @@ def test_ill_conditioned_h_is_damped_around_the_last_input():
     H = np.array([[1.0, 1.0], [1.0, 1.0 + 1e-13]])
     rhs = np.array([1.0, 2.0])  # inconsistent along the weak direction
     u_prev = np.array([0.3, 0.3])
-    u, rcond, status = solve_law(H, rhs, u_prev, rcond_min=1e-9)
+    u, rcond, status = solve_law(H, rhs, u_prev, rcond_min=1e-6)
     assert status is LawStatus.ILL_CONDITIONED
-    assert rcond < 1e-9
+    assert rcond < 1e-6
     assert np.isfinite(u).all()
     assert np.max(np.abs(u - u_prev)) < 1.0  # an exact solve would move by ~1e13
+    # the weak direction's gain is bounded by 1 / (2 lambda), lambda = sigma_max rcond_min
+    smax = np.linalg.svd(H, compute_uv=False)[0]
+    bound = np.linalg.norm(rhs - H @ u_prev) / (2 * smax * 1e-6)
+    assert np.linalg.norm(u - u_prev) <= bound
 
 
-@pytest.mark.parametrize("H", [np.zeros((2, 2)), np.full((2, 2), np.nan), np.zeros((3, 2))])
+def test_law_is_continuous_across_the_conditioning_threshold():
+    """Two nearly equal models on either side of rcond_min give nearly equal inputs."""
+    rhs = np.array([0.0, 1e-6])
+    u_prev = np.zeros(2)
+    rcond_min = 1e-6
+    u_above, _, s_above = solve_law(np.diag([1.0, 1.01e-6]), rhs, u_prev, rcond_min)
+    u_below, _, s_below = solve_law(np.diag([1.0, 0.99e-6]), rhs, u_prev, rcond_min)
+    assert s_above is LawStatus.OK and s_below is LawStatus.ILL_CONDITIONED
+    assert 0.4 < u_below[1] / u_above[1] < 0.6  # half the gain, not 1e-6 of it
+
+
+@pytest.mark.parametrize(
+    "H",
+    [
+        np.zeros((2, 2)),
+        np.full((2, 2), np.nan),
+        np.zeros((3, 2)),
+        np.array([[np.inf, 0], [0, 1.0]]),
+    ],
+)
 def test_singular_or_bad_h_keeps_the_last_input(H):
     u_prev = np.array([1.5, -0.5])
     u, rcond, status = solve_law(H, np.ones(H.shape[0]), u_prev)

@@ -139,3 +139,43 @@ def test_state_round_trip():
     np.testing.assert_array_equal(other.theta, est.theta)
     psi, y = rng.normal(size=4), rng.normal(size=2)
     np.testing.assert_allclose(other.update(psi, y), est.update(psi, y), rtol=1e-12)
+
+
+def test_state_is_a_copy_even_for_one_output():
+    est = Mrls(np.zeros((3, 1)), AdaptationSettings())
+    saved = est.state()
+    est.update(np.ones(3), np.ones(1))
+    assert not np.shares_memory(saved["theta"], est.theta)
+    np.testing.assert_array_equal(saved["theta"], 0.0)
+
+
+def test_restore_keeps_the_reset_hold_off():
+    settings = AdaptationSettings(p0=10.0, reset_threshold=0.5, reset_holdoff=20)
+    est = Mrls(np.zeros((2, 1)), settings)
+    psi = np.array([1.0, 0.0])
+    est.update(psi, np.array([5.0]))  # reset at sample 1
+    assert est.resets == 1
+    other = Mrls(np.zeros((2, 1)), settings)
+    for _ in range(50):  # an estimator that already ran
+        other.update(np.array([0.0, 1.0]), np.zeros(1))
+    other.restore(est.state())
+    for target in (est, other):
+        target.update(psi, np.array([50.0]))  # inside the hold-off: no second reset
+    assert est.resets == other.resets == 1
+
+
+def test_the_sample_that_triggers_a_reset_is_not_fitted():
+    """An outlier resets P but does not drag the estimate to itself."""
+    est = Mrls(np.array([[0.9], [0.5]]), AdaptationSettings(p0=1000.0, reset_threshold=0.5))
+    psi = np.array([1.0, 1.0])
+    est.update(psi, np.array([1.4 + 10.0]))  # a spike of +10
+    assert est.resets == 1
+    np.testing.assert_array_equal(est.theta, [[0.9], [0.5]])
+
+
+def test_loss_of_definiteness_resets_instead_of_diverging():
+    est = Mrls(np.zeros((2, 1)), AdaptationSettings(p0=1.0))
+    est._Q[:] = np.array([[1.0, 0.0], [0.0, -1.0]])  # rounding made P indefinite
+    est.update(np.array([0.0, 1.0]), np.ones(1))
+    assert est.drain_events()[-1].cause == "numerical"
+    np.testing.assert_array_equal(est.P, np.eye(2))
