@@ -1,0 +1,340 @@
+"""The operator's loop file, as validated pydantic models (frozen).
+
+One TOML file describes one control loop: its period, the plant connection, the signals
+(outputs = controlled variables, inputs = manipulated variables, their setpoints, the mode
+and heartbeat registers), the controller, and persistence and telemetry. Unknown keys are
+errors (a typo must not silently fall back to a default). ``apc-gateway schema`` prints
+the JSON Schema of this format for editors.
+"""
+
+from __future__ import annotations
+
+import itertools
+from typing import Annotated, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+__all__ = [
+    "AdaptationConfig",
+    "ControllerConfig",
+    "DriverConfig",
+    "HeartbeatConfig",
+    "InputSignal",
+    "LoopConfig",
+    "ModbusPlant",
+    "ModeConfig",
+    "OutputSignal",
+    "PersistenceConfig",
+    "PriorModel",
+    "Register",
+    "TelemetryConfig",
+]
+
+_NAME = r"^[A-Za-z][A-Za-z0-9_-]{0,63}$"
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True, str_strip_whitespace=True)
+
+
+FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
+PositiveFloat = Annotated[float, Field(gt=0, allow_inf_nan=False)]
+
+
+class Register(_Model):
+    """A Modbus location: table, zero-based protocol address, data type."""
+
+    table: Literal["holding", "input", "coil", "discrete"]
+    address: Annotated[int, Field(ge=0, le=65535)]
+    type: Literal["float32", "int16", "uint16", "int32", "uint32", "bool"] = "float32"
+    word_order: Literal["big", "little"] | None = None
+    scale: FiniteFloat = 1.0
+    offset: FiniteFloat = 0.0
+
+    @model_validator(mode="after")
+    def _consistent(self) -> Register:
+        bit_table = self.table in ("coil", "discrete")
+        if bit_table != (self.type == "bool"):
+            raise ValueError(
+                f"type {self.type!r} does not fit table {self.table!r} "
+                "(coils and discrete inputs are bool, registers are not)"
+            )
+        if self.scale == 0:
+            raise ValueError("scale must not be 0")
+        width = 2 if self.type in ("float32", "int32", "uint32") else 1
+        if self.address + width - 1 > 65535:
+            raise ValueError(f"a {self.type} at address {self.address} runs past 65535")
+        return self
+
+    @property
+    def width(self) -> int:
+        """Registers (or bits) the value occupies."""
+        return 2 if self.type in ("float32", "int32", "uint32") else 1
+
+    @property
+    def writable(self) -> bool:
+        """Whether the Modbus table can be written by a client."""
+        return self.table in ("holding", "coil")
+
+
+def _check_range(value: tuple[float, float]) -> tuple[float, float]:
+    lo, hi = value
+    if not lo < hi:
+        raise ValueError(f"must be [low, high] with low < high, got [{lo}, {hi}]")
+    return value
+
+
+class OutputSignal(_Model):
+    """A controlled variable: a measurement with its setpoint."""
+
+    name: Annotated[str, Field(pattern=_NAME)]
+    modbus: Register | None = None
+    node: str | None = None
+    range: tuple[FiniteFloat, FiniteFloat]
+    max_rate: PositiveFloat | None = None
+    frozen_cycles: Annotated[int, Field(ge=2)] | None = None
+    setpoint_modbus: Register | None = None
+    setpoint_node: str | None = None
+    setpoint_range: tuple[FiniteFloat, FiniteFloat] | None = None
+    setpoint_default: FiniteFloat
+    unit: str = ""
+
+    _range = field_validator("range", "setpoint_range")(
+        lambda v: v if v is None else _check_range(v)
+    )
+
+    @model_validator(mode="after")
+    def _setpoint_inside(self) -> OutputSignal:
+        lo, hi = self.setpoint_range or self.range
+        if not lo <= self.setpoint_default <= hi:
+            raise ValueError(f"setpoint_default {self.setpoint_default} is outside [{lo}, {hi}]")
+        return self
+
+
+class InputSignal(_Model):
+    """A manipulated variable: the command the gateway writes."""
+
+    name: Annotated[str, Field(pattern=_NAME)]
+    modbus: Register | None = None
+    node: str | None = None
+    applied_modbus: Register | None = None
+    applied_node: str | None = None
+    range: tuple[FiniteFloat, FiniteFloat]
+    rate_max: PositiveFloat | None = None
+    safe: FiniteFloat
+    shutdown: FiniteFloat | None = None
+    initial: FiniteFloat | None = None
+    unit: str = ""
+
+    _range = field_validator("range")(_check_range)
+
+    @model_validator(mode="after")
+    def _values_inside(self) -> InputSignal:
+        lo, hi = self.range
+        for key in ("safe", "shutdown", "initial"):
+            v = getattr(self, key)
+            if v is not None and not lo <= v <= hi:
+                raise ValueError(f"{key} = {v} is outside the range [{lo}, {hi}]")
+        return self
+
+
+class ModbusPlant(_Model):
+    """Connection to a Modbus TCP server (the PLC)."""
+
+    protocol: Literal["modbus"]
+    host: Annotated[str, Field(min_length=1)]
+    port: Annotated[int, Field(ge=1, le=65535)] = 502
+    device_id: Annotated[int, Field(ge=0, le=255)] = 1
+    timeout_s: PositiveFloat = 0.5
+    reconnect_initial_s: PositiveFloat = 0.2
+    reconnect_max_s: PositiveFloat = 10.0
+    word_order: Literal["big", "little"] = "big"
+    max_block: Annotated[int, Field(ge=1, le=125)] = 120
+
+    @model_validator(mode="after")
+    def _backoff(self) -> ModbusPlant:
+        if self.reconnect_max_s < self.reconnect_initial_s:
+            raise ValueError("reconnect_max_s must be >= reconnect_initial_s")
+        return self
+
+
+class ModeConfig(_Model):
+    """The PLC's mode register and the mode rules."""
+
+    modbus: Register | None = None
+    node: str | None = None
+    codes: dict[Literal["MONITOR", "MANUAL", "AUTO", "HOLD"], Annotated[int, Field(ge=0)]] = {
+        "MONITOR": 0,
+        "MANUAL": 1,
+        "AUTO": 2,
+        "HOLD": 3,
+    }
+    initial: Literal["MONITOR", "MANUAL", "AUTO", "HOLD"] = "MONITOR"
+    bad_cycles_to_hold: Annotated[int, Field(ge=1)] = 3
+    bumpless_cycles: Annotated[int, Field(ge=1)] = 10
+    hold_output: Literal["last", "safe"] = "last"
+
+    @field_validator("codes")
+    @classmethod
+    def _codes(cls, v: dict[str, int]) -> dict[str, int]:
+        if set(v) != {"MONITOR", "MANUAL", "AUTO", "HOLD"}:
+            raise ValueError("must give a code for each of MONITOR, MANUAL, AUTO, HOLD")
+        if len(set(v.values())) != 4:
+            raise ValueError("the four mode codes must differ")
+        return v
+
+
+class HeartbeatConfig(_Model):
+    """The register the gateway increments every good cycle (PLC watchdog)."""
+
+    modbus: Register | None = None
+    node: str | None = None
+    modulo: Annotated[int, Field(ge=2, le=65536)] = 65536
+
+
+class DriverConfig(_Model):
+    """Reference model of the driver block for one output (or all)."""
+
+    kind: Literal["first_order", "second_order"] = "first_order"
+    tau_s: Annotated[float, Field(ge=0, allow_inf_nan=False)]
+    zeta: PositiveFloat = 1.0
+
+
+class PriorModel(_Model):
+    """Prior ARX model: ``A`` (n, r, r) and ``B`` (m, r, s) as nested lists."""
+
+    A: list[list[list[FiniteFloat]]]
+    B: list[list[list[FiniteFloat]]]
+
+
+class AdaptationConfig(_Model):
+    """The adaptation mechanism (MRLS) and its supervision."""
+
+    enabled: bool = True
+    forgetting: Annotated[float, Field(gt=0, le=1)] = 1.0
+    p0: PositiveFloat = 10.0
+    reset_threshold: PositiveFloat | list[PositiveFloat] | None = None
+    reset_holdoff: Annotated[int, Field(ge=0)] = 20
+    trace_max: PositiveFloat | None = None
+    dead_zone: Annotated[float, Field(ge=0, allow_inf_nan=False)] = 0.0
+
+
+class ControllerConfig(_Model):
+    """The MIMO-APC."""
+
+    n: Annotated[int, Field(ge=1, le=10)]
+    m: Annotated[int, Field(ge=1, le=10)]
+    horizon: Annotated[int, Field(ge=1, le=100)]
+    offset: Literal["none", "bias", "delta"] = "delta"
+    rcond_min: Annotated[float, Field(gt=0, lt=1)] = 1e-6
+    driver: DriverConfig | list[DriverConfig]
+    prior: PriorModel
+    adaptation: AdaptationConfig = AdaptationConfig()
+
+
+class PersistenceConfig(_Model):
+    """Where and how often the controller state is saved."""
+
+    path: Annotated[str, Field(min_length=1)] | None = None
+    every_cycles: Annotated[int, Field(ge=1)] = 60
+
+
+class TelemetryConfig(_Model):
+    """Zenoh telemetry (loopback-only by default)."""
+
+    enabled: bool = True
+    mode: Literal["peer", "client"] = "peer"
+    connect: list[str] = []
+    listen: list[str] = ["tcp/127.0.0.1:0"]
+    multicast_scouting: bool = False
+    queue_size: Annotated[int, Field(ge=1, le=1_000_000)] = 1000
+
+
+class LoopConfig(_Model):
+    """One control loop."""
+
+    name: Annotated[str, Field(pattern=_NAME)]
+    site: Annotated[str, Field(pattern=_NAME)] = "site"
+    period_s: Annotated[float, Field(gt=0, le=3600, allow_inf_nan=False)]
+    plant: ModbusPlant
+    outputs: Annotated[list[OutputSignal], Field(min_length=1, max_length=64)]
+    inputs: Annotated[list[InputSignal], Field(min_length=1, max_length=64)]
+    mode: ModeConfig = ModeConfig()
+    heartbeat: HeartbeatConfig | None = None
+    controller: ControllerConfig
+    persistence: PersistenceConfig = PersistenceConfig()
+    telemetry: TelemetryConfig = TelemetryConfig()
+
+    @model_validator(mode="after")
+    def _cross_checks(self) -> LoopConfig:
+        names = [s.name for s in self.outputs] + [s.name for s in self.inputs]
+        dupes = sorted({n for n in names if names.count(n) > 1})
+        if dupes:
+            raise ValueError(f"signal names must be unique, repeated: {', '.join(dupes)}")
+        r, s = len(self.outputs), len(self.inputs)
+        c = self.controller
+        _check_shape(c.prior.A, (c.n, r, r), "controller.prior.A")
+        _check_shape(c.prior.B, (c.m, r, s), "controller.prior.B")
+        if isinstance(c.driver, list) and len(c.driver) != r:
+            raise ValueError(f"controller.driver: give one driver or {r} (one per output)")
+        thr = c.adaptation.reset_threshold
+        if isinstance(thr, list) and len(thr) != r:
+            raise ValueError(
+                f"controller.adaptation.reset_threshold: give one value or {r}, got {len(thr)}"
+            )
+        if self.plant.protocol == "modbus":
+            _check_modbus_points(self)
+        return self
+
+
+def _check_shape(value: list, shape: tuple[int, int, int], where: str) -> None:
+    got = (len(value), len(value[0]) if value else 0, len(value[0][0]) if value and value[0] else 0)
+    ragged = any(len(row) != shape[1] or any(len(c) != shape[2] for c in row) for row in value)
+    if got != shape or ragged:
+        raise ValueError(f"{where} must have shape {shape} (order, outputs, ...), got {got}")
+
+
+def _check_modbus_points(cfg: LoopConfig) -> None:
+    def need(reg: Register | None, where: str, writable: bool) -> None:
+        if reg is None:
+            raise ValueError(f"{where}: a Modbus loop needs a modbus location")
+        if writable and not reg.writable:
+            raise ValueError(f"{where}: table {reg.table!r} cannot be written")
+
+    for i, o in enumerate(cfg.outputs):
+        need(o.modbus, f"outputs[{i}].modbus", False)
+        if o.setpoint_modbus is not None:
+            need(o.setpoint_modbus, f"outputs[{i}].setpoint_modbus", True)
+    for i, inp in enumerate(cfg.inputs):
+        need(inp.modbus, f"inputs[{i}].modbus", True)
+    if cfg.mode.modbus is not None:
+        need(cfg.mode.modbus, "mode.modbus", True)
+    if cfg.heartbeat is not None:
+        need(cfg.heartbeat.modbus, "heartbeat.modbus", True)
+    # overlapping registers in the same table are a typo
+    spans: list[tuple[str, int, int, str]] = []
+    for where, reg in _registers(cfg):
+        spans.append((reg.table, reg.address, reg.address + reg.width, where))
+    spans.sort()
+    for a, b in itertools.pairwise(spans):
+        if a[0] == b[0] and b[1] < a[2]:
+            raise ValueError(f"{b[3]} overlaps {a[3]} ({a[0]} address {b[1]})")
+
+
+def _registers(cfg: LoopConfig) -> list[tuple[str, Register]]:
+    out: list[tuple[str, Register]] = []
+    for i, o in enumerate(cfg.outputs):
+        if o.modbus:
+            out.append((f"outputs[{i}].modbus", o.modbus))
+        if o.setpoint_modbus:
+            out.append((f"outputs[{i}].setpoint_modbus", o.setpoint_modbus))
+    for i, inp in enumerate(cfg.inputs):
+        if inp.modbus:
+            out.append((f"inputs[{i}].modbus", inp.modbus))
+        if inp.applied_modbus:
+            out.append((f"inputs[{i}].applied_modbus", inp.applied_modbus))
+    if cfg.mode.modbus:
+        out.append(("mode.modbus", cfg.mode.modbus))
+    if cfg.heartbeat and cfg.heartbeat.modbus:
+        out.append(("heartbeat.modbus", cfg.heartbeat.modbus))
+    return out

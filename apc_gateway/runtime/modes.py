@@ -1,0 +1,82 @@
+"""Operating modes of a loop and the rules for moving between them.
+
+========  ===========================================================================
+MONITOR   read and publish; nothing is written (the ros2_control read-only state)
+MANUAL    the operator's output is written; the controller tracks it and learns
+AUTO      the MIMO-APC computes the output
+HOLD      the last good (or configured safe) output is held; entered automatically
+          after too many bad cycles or a communication loss
+========  ===========================================================================
+
+AUTO falls to HOLD on its own; it is never re-entered without an operator request. A
+request is a *change* of the PLC's mode register: when the gateway leaves a mode on its
+own it writes the new mode into that register, so the HMI shows it and the operator has
+to write AUTO again.
+"""
+
+from __future__ import annotations
+
+import enum
+
+__all__ = ["Mode", "ModeMachine"]
+
+
+class Mode(enum.IntEnum):
+    """Operating mode; the values are the default codes of the PLC's mode register."""
+
+    MONITOR = 0
+    MANUAL = 1
+    AUTO = 2
+    HOLD = 3
+
+
+class ModeMachine:
+    """Mode state with the automatic AUTO -> HOLD fallback.
+
+    Parameters
+    ----------
+    initial : Mode
+        Mode at start.
+    bad_cycles_to_hold : int
+        Consecutive bad cycles in AUTO or MANUAL that force HOLD.
+    """
+
+    def __init__(self, initial: Mode, bad_cycles_to_hold: int) -> None:
+        if bad_cycles_to_hold < 1:
+            raise ValueError(f"bad_cycles_to_hold must be >= 1, got {bad_cycles_to_hold}")
+        self.mode = initial
+        self.bad_cycles_to_hold = bad_cycles_to_hold
+        self.bad_cycles = 0
+        self.reason = "start"
+
+    def request(self, mode: Mode, *, inputs_good: bool) -> tuple[bool, str]:
+        """An operator asks for ``mode``; return ``(changed, reason)``.
+
+        AUTO and MANUAL need good inputs (AUTO is refused while the inputs are bad; the
+        loop stays where it is). MONITOR and HOLD are always granted.
+        """
+        if mode == self.mode:
+            return False, f"already in {mode.name}"
+        if mode in (Mode.AUTO, Mode.MANUAL) and not inputs_good:
+            return False, f"{mode.name} refused: inputs are bad"
+        self.mode = mode
+        self.bad_cycles = 0
+        self.reason = "operator request"
+        return True, "operator request"
+
+    def observe(self, *, inputs_good: bool, comm_ok: bool) -> tuple[bool, str]:
+        """Account for one cycle; return ``(changed, reason)`` when it forces HOLD."""
+        if inputs_good and comm_ok:
+            self.bad_cycles = 0
+            return False, ""
+        self.bad_cycles += 1
+        if self.mode in (Mode.AUTO, Mode.MANUAL):
+            if not comm_ok:
+                self.mode = Mode.HOLD
+                self.reason = "communication lost"
+                return True, self.reason
+            if self.bad_cycles >= self.bad_cycles_to_hold:
+                self.mode = Mode.HOLD
+                self.reason = f"{self.bad_cycles} consecutive bad cycles"
+                return True, self.reason
+        return False, ""

@@ -1,0 +1,102 @@
+"""Which fieldbus signals a loop reads and writes, derived from its config.
+
+The loop addresses signals by name; the composition root maps each name to a Modbus
+register or an OPC UA node. Names of the auxiliary signals are derived from the loop's
+signal names so they can never collide (``:`` is not allowed in a signal name).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from apc_gateway.config.models import LoopConfig
+
+__all__ = ["HEARTBEAT", "MODE", "SignalPlan"]
+
+MODE = ":mode"
+"""Name of the mode register signal."""
+
+HEARTBEAT = ":heartbeat"
+"""Name of the heartbeat register signal."""
+
+
+def setpoint_signal(output: str) -> str:
+    """Name of the setpoint signal of an output."""
+    return f"{output}:sp"
+
+
+def applied_signal(inp: str) -> str:
+    """Name of the read-back of the input the plant really applies."""
+    return f"{inp}:applied"
+
+
+@dataclass(frozen=True)
+class SignalPlan:
+    """The loop's signals by role (names as used in :class:`~apc_gateway.fieldbus.Reading`).
+
+    Attributes
+    ----------
+    outputs, inputs : tuple of str
+        Controlled and manipulated variables, in controller order.
+    setpoints : dict
+        Output name -> setpoint signal name, for outputs with an HMI setpoint.
+    applied : dict
+        Input name -> read-back signal name, for inputs with one.
+    mode, heartbeat : str or None
+        Signal names, or None when not configured.
+    """
+
+    outputs: tuple[str, ...]
+    inputs: tuple[str, ...]
+    setpoints: dict[str, str]
+    applied: dict[str, str]
+    mode: str | None
+    heartbeat: str | None
+
+    @classmethod
+    def from_config(cls, config: LoopConfig) -> SignalPlan:
+        """Derive the plan of a loop file."""
+        modbus = config.plant.protocol == "modbus"
+
+        def has(reg: object, node: object) -> bool:
+            return (reg if modbus else node) is not None
+
+        return cls(
+            outputs=tuple(o.name for o in config.outputs),
+            inputs=tuple(i.name for i in config.inputs),
+            setpoints={
+                o.name: setpoint_signal(o.name)
+                for o in config.outputs
+                if has(o.setpoint_modbus, o.setpoint_node)
+            },
+            applied={
+                i.name: applied_signal(i.name)
+                for i in config.inputs
+                if has(i.applied_modbus, i.applied_node)
+            },
+            mode=MODE if has(config.mode.modbus, config.mode.node) else None,
+            heartbeat=(
+                HEARTBEAT
+                if config.heartbeat is not None
+                and has(config.heartbeat.modbus, config.heartbeat.node)
+                else None
+            ),
+        )
+
+    @property
+    def reads(self) -> tuple[str, ...]:
+        """Every signal read each cycle."""
+        extra = [self.mode] if self.mode else []
+        return (
+            *self.outputs,
+            *self.setpoints.values(),
+            *self.inputs,
+            *self.applied.values(),
+            *extra,
+        )
+
+    @property
+    def writes(self) -> tuple[str, ...]:
+        """Every signal the loop may write."""
+        extra = [s for s in (self.mode, self.heartbeat) if s]
+        return (*self.inputs, *self.setpoints.values(), *extra)

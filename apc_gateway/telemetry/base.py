@@ -1,0 +1,66 @@
+"""The telemetry interface the control loop publishes through.
+
+Publishing must never block or slow the loop: a sink queues records in a bounded queue,
+drops (and counts) what does not fit, and does its I/O elsewhere.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+from typing import Any, Protocol, runtime_checkable
+
+__all__ = ["NullSink", "StateProvider", "TelemetrySink"]
+
+StateProvider = Callable[[], Mapping[str, Any]]
+"""Returns the current state and model of a loop (answer of the state query)."""
+
+
+@runtime_checkable
+class TelemetrySink(Protocol):
+    """Where loops publish telemetry and events."""
+
+    def register_loop(self, loop: str, state: StateProvider) -> None:
+        """Announce a loop (liveliness) and serve its state on request."""
+        ...
+
+    def unregister_loop(self, loop: str) -> None:
+        """Withdraw a loop's liveliness and state."""
+        ...
+
+    def publish_telemetry(self, loop: str, record: Mapping[str, Any]) -> None:
+        """Queue one per-cycle record; never blocks."""
+        ...
+
+    def publish_event(self, loop: str, event: Mapping[str, Any]) -> None:
+        """Queue one event (mode change, covariance reset, fault, recovery); never blocks."""
+        ...
+
+    @property
+    def dropped(self) -> int:
+        """Records dropped because the queue was full or the transport refused them."""
+        ...
+
+    def close(self) -> None:
+        """Flush what can be flushed quickly and release the transport."""
+        ...
+
+
+class NullSink:
+    """A sink that publishes nothing (telemetry disabled)."""
+
+    dropped = 0
+
+    def register_loop(self, loop: str, state: StateProvider) -> None:
+        """Do nothing."""
+
+    def unregister_loop(self, loop: str) -> None:
+        """Do nothing."""
+
+    def publish_telemetry(self, loop: str, record: Mapping[str, Any]) -> None:
+        """Do nothing."""
+
+    def publish_event(self, loop: str, event: Mapping[str, Any]) -> None:
+        """Do nothing."""
+
+    def close(self) -> None:
+        """Do nothing."""
