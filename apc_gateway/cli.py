@@ -1,5 +1,10 @@
-"""Command line of apc-gateway (the composition root that picks concrete classes).
+"""Command line of apc-gateway.
 
+``apc-gateway run FILE...``       run control loops (one loop file each) until SIGTERM
+``apc-gateway check FILE...``     validate loop files without connecting
+``apc-gateway schema``            JSON Schema of the loop file format
+``apc-gateway demo``              the quadruple tank, emulated, under MIMO-APC control
+``apc-gateway tail``              live table of the loops' Zenoh telemetry
 ``apc-gateway simulate``          offline closed loop against in-process plant models
 ``apc-gateway bench controller``  time one adaptive MIMO-APC step (and a reference MPC)
 
@@ -11,8 +16,10 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import sys
 from collections.abc import Sequence
+from pathlib import Path
 
 __all__ = ["main"]
 
@@ -36,9 +43,58 @@ def _positive_int(text: str) -> int:
     return value
 
 
+def _positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a number, got {text!r}") from None
+    if not (value > 0 and value != float("inf")):
+        raise argparse.ArgumentTypeError(f"must be > 0, got {text}")
+    return value
+
+
 def _build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="apc-gateway", description=__doc__.split("\n\n")[0])
+    parser.add_argument(
+        "--log-level",
+        default="INFO",
+        choices=("DEBUG", "INFO", "WARNING", "ERROR"),
+        help="log level (logs go to stderr)",
+    )
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    run = sub.add_parser("run", help="run control loops until SIGTERM/SIGINT")
+    run.add_argument("files", nargs="+", metavar="FILE", help="loop files (TOML)")
+    run.add_argument(
+        "--speed",
+        type=_positive_float,
+        default=1.0,
+        help="plant seconds per wall second (only against an emulator at --speed)",
+    )
+    run.add_argument("--state-dir", type=Path, help="directory for persisted controller states")
+    run.add_argument("--no-telemetry", action="store_true", help="publish nothing")
+
+    check = sub.add_parser("check", help="validate loop files without connecting")
+    check.add_argument("files", nargs="+", metavar="FILE")
+
+    sub.add_parser("schema", help="print the JSON Schema of the loop file format")
+
+    demo = sub.add_parser("demo", help="quadruple tank (emulated) under MIMO-APC control")
+    demo.add_argument("--speed", type=_positive_float, default=25.0, help="emulator speed")
+    demo.add_argument("--out", type=Path, default=Path("out"), help="where the plot goes")
+    demo.add_argument("--no-plot", action="store_true", help="skip the PNG plot")
+
+    tail = sub.add_parser("tail", help="print live telemetry of the loops")
+    tail.add_argument("--site", help="only this site")
+    tail.add_argument("--loop", help="only this loop")
+    tail.add_argument(
+        "--connect",
+        action="append",
+        metavar="ENDPOINT",
+        help="zenoh endpoint of a gateway (default tcp/127.0.0.1:7447; repeatable)",
+    )
+    tail.add_argument("--count", type=_positive_int, help="stop after this many records")
+    tail.add_argument("--duration", type=_positive_float, help="stop after this many seconds")
 
     sim = sub.add_parser(
         "simulate",
@@ -103,6 +159,98 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_check(args: argparse.Namespace) -> int:
+    from apc_gateway.config import ConfigError, load_loop_config
+
+    bad = False
+    for path in args.files:
+        try:
+            cfg = load_loop_config(path)
+        except ConfigError as exc:
+            bad = True
+            for line in exc.errors:
+                print(line, file=sys.stderr)
+            continue
+        print(
+            f"{path}: ok (loop {cfg.name!r}, {len(cfg.outputs)} outputs, {len(cfg.inputs)} "
+            f"inputs, {cfg.plant.protocol}, period {cfg.period_s:g} s)"
+        )
+    return 2 if bad else 0
+
+
+def _cmd_schema(args: argparse.Namespace) -> int:
+    from apc_gateway.config import config_json_schema
+
+    print(json.dumps(config_json_schema(), indent=2))
+    return 0
+
+
+def _cmd_run(args: argparse.Namespace) -> int:
+    import asyncio
+
+    from apc_gateway.app import LoopSpec, install_stop_handlers, run_service
+    from apc_gateway.config import ConfigError, load_loop_configs
+
+    try:
+        configs = load_loop_configs(args.files)
+    except ConfigError as exc:
+        for line in exc.errors:
+            print(line, file=sys.stderr)
+        return 2
+    if args.state_dir is not None and not args.state_dir.is_dir():
+        print(f"apc-gateway: --state-dir {args.state_dir}: not a directory", file=sys.stderr)
+        return 2
+    specs = [LoopSpec(c, Path(p)) for c, p in zip(configs, args.files, strict=True)]
+
+    async def main_async() -> None:
+        stop = asyncio.Event()
+        install_stop_handlers(stop)
+        await run_service(
+            specs,
+            stop=stop,
+            speed=args.speed,
+            state_dir=args.state_dir,
+            telemetry=not args.no_telemetry,
+        )
+
+    try:
+        asyncio.run(main_async())
+    except RuntimeError as exc:  # e.g. TelemetryError: the zenoh listener cannot open
+        print(f"apc-gateway: {exc}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def _cmd_demo(args: argparse.Namespace) -> int:
+    from apc_gateway.demo import run_demo
+
+    return run_demo(speed=args.speed, out_dir=args.out, plot_png=not args.no_plot)
+
+
+def _cmd_tail(args: argparse.Namespace) -> int:
+    import asyncio
+
+    from apc_gateway.telemetry.tail import tail
+    from apc_gateway.telemetry.zenoh_sink import ZenohSettings
+
+    try:
+        settings = ZenohSettings(
+            mode="client", connect=tuple(args.connect or ["tcp/127.0.0.1:7447"]), listen=()
+        )
+    except ValueError as exc:
+        print(f"apc-gateway tail: --connect: {exc}", file=sys.stderr)
+        return 2
+    try:
+        return asyncio.run(
+            tail(settings, args.site, args.loop, max_records=args.count, duration=args.duration)
+        )
+    except KeyboardInterrupt:
+        return 0
+    except RuntimeError as exc:
+        print(f"apc-gateway tail: {exc}", file=sys.stderr)
+        return 1
+
+
 def _cmd_bench_controller(args: argparse.Namespace) -> int:
     from apc_gateway.bench.controller import run_controller_bench
 
@@ -138,8 +286,21 @@ def main(argv: Sequence[str] | None = None) -> int:
     except UsageError as exc:
         print(exc, file=sys.stderr)
         return 2
-    if args.command == "simulate":
-        return _cmd_simulate(args)
+    logging.basicConfig(
+        level=args.log_level,
+        stream=sys.stderr,
+        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+    )
+    commands = {
+        "run": _cmd_run,
+        "check": _cmd_check,
+        "schema": _cmd_schema,
+        "demo": _cmd_demo,
+        "tail": _cmd_tail,
+        "simulate": _cmd_simulate,
+    }
+    if args.command in commands:
+        return commands[args.command](args)
     if args.command == "bench" and args.bench == "controller":
         return _cmd_bench_controller(args)
     print(f"apc-gateway: unknown command {args.command!r}", file=sys.stderr)

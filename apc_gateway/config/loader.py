@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import tomllib
 from collections.abc import Sequence
 from pathlib import Path
@@ -36,6 +37,8 @@ def _key_path(loc: tuple[int | str, ...]) -> str:
     return "".join(parts) or "(top level)"
 
 
+_LEADING_PATH = re.compile(r"^([A-Za-z_][\w]*(?:\[\d+\]|\.[A-Za-z_][\w]*)*): ")
+
 _NAME_RULE = "must start with a letter and hold only letters, digits, '_' and '-' (<= 64)"
 
 
@@ -53,7 +56,9 @@ def _describe(err: dict) -> str:
     }
     if kind in bounds:
         op, key = bounds[kind]
-        return f"must be {op} {ctx.get(key)}{got}"
+        bound = ctx.get(key)
+        shown = f"{bound:g}" if isinstance(bound, int | float) else str(bound)
+        return f"must be {op} {shown}{got}"
     if kind == "extra_forbidden":
         return "unknown key (check the spelling)"
     if kind == "missing":
@@ -103,7 +108,13 @@ def load_loop_config(path: str | Path) -> LoopConfig:
     except ValidationError as exc:
         lines = []
         for err in exc.errors(include_url=False):
-            lines.append(f"{p}: {_key_path(tuple(err['loc']))}: {_describe(dict(err))}")
+            where = _key_path(tuple(err["loc"]))
+            reason = _describe(dict(err))
+            # cross-checks of the whole file name their own key path: "a.b[0].c: reason"
+            m = _LEADING_PATH.match(reason)
+            if where == "(top level)" and m:
+                where, reason = m.group(1), reason[m.end() :]
+            lines.append(f"{p}: {where}: {reason}")
         raise ConfigError(lines) from None
 
 

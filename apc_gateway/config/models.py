@@ -245,7 +245,7 @@ class TelemetryConfig(_Model):
     enabled: bool = True
     mode: Literal["peer", "client"] = "peer"
     connect: list[str] = []
-    listen: list[str] = ["tcp/127.0.0.1:0"]
+    listen: list[str] = ["tcp/127.0.0.1:7447"]
     multicast_scouting: bool = False
     queue_size: Annotated[int, Field(ge=1, le=1_000_000)] = 1000
 
@@ -270,7 +270,9 @@ class LoopConfig(_Model):
         names = [s.name for s in self.outputs] + [s.name for s in self.inputs]
         dupes = sorted({n for n in names if names.count(n) > 1})
         if dupes:
-            raise ValueError(f"signal names must be unique, repeated: {', '.join(dupes)}")
+            raise ValueError(
+                f"outputs/inputs: signal names must be unique, repeated: {', '.join(dupes)}"
+            )
         r, s = len(self.outputs), len(self.inputs)
         c = self.controller
         _check_shape(c.prior.A, (c.n, r, r), "controller.prior.A")
@@ -291,7 +293,7 @@ def _check_shape(value: list, shape: tuple[int, int, int], where: str) -> None:
     got = (len(value), len(value[0]) if value else 0, len(value[0][0]) if value and value[0] else 0)
     ragged = any(len(row) != shape[1] or any(len(c) != shape[2] for c in row) for row in value)
     if got != shape or ragged:
-        raise ValueError(f"{where} must have shape {shape} (order, outputs, ...), got {got}")
+        raise ValueError(f"{where}: must have shape {shape} (order, outputs, ...), got {got}")
 
 
 def _check_modbus_points(cfg: LoopConfig) -> None:
@@ -318,7 +320,7 @@ def _check_modbus_points(cfg: LoopConfig) -> None:
     spans.sort()
     for a, b in itertools.pairwise(spans):
         if a[0] == b[0] and b[1] < a[2]:
-            raise ValueError(f"{b[3]} overlaps {a[3]} ({a[0]} address {b[1]})")
+            raise ValueError(f"{b[3]}: overlaps {a[3]} ({a[0]} address {b[1]})")
 
 
 def _registers(cfg: LoopConfig) -> list[tuple[str, Register]]:

@@ -1,5 +1,7 @@
 """Fieldbus adapters behind one small interface (:mod:`apc_gateway.fieldbus.base`)."""
 
+from typing import TYPE_CHECKING
+
 from .base import (
     FieldbusAdapter,
     FieldbusError,
@@ -21,3 +23,36 @@ __all__ = [
     "SignalValue",
     "WriteRefusedError",
 ]
+
+# The Modbus adapter is exported lazily: importing this package (e.g. for `base`) must not
+# pull in pymodbus (about 90 ms of imports) for code that never talks Modbus.
+_MODBUS_EXPORTS = frozenset(
+    {
+        "InvalidCommandError",
+        "ModbusAdapter",
+        "ModbusPoint",
+        "ModbusSettings",
+        "ModbusStats",
+        "ModbusWriteRefusedError",
+        "ReadBlock",
+    }
+)
+__all__ += sorted(_MODBUS_EXPORTS)
+
+if TYPE_CHECKING:
+    from .modbus import InvalidCommandError as InvalidCommandError
+    from .modbus import ModbusAdapter as ModbusAdapter
+    from .modbus import ModbusPoint as ModbusPoint
+    from .modbus import ModbusSettings as ModbusSettings
+    from .modbus import ModbusStats as ModbusStats
+    from .modbus import ModbusWriteRefusedError as ModbusWriteRefusedError
+    from .modbus import ReadBlock as ReadBlock
+
+
+def __getattr__(name: str) -> object:
+    """Import :mod:`apc_gateway.fieldbus.modbus` on first use of one of its exports."""
+    if name in _MODBUS_EXPORTS:
+        from . import modbus
+
+        return getattr(modbus, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

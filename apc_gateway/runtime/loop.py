@@ -159,21 +159,16 @@ class ControlLoop:
         self._assert_mode = True  # write our mode into the PLC register at the next chance
         self._resync = 0
         self._gap = True
-        self._seq = 0
         self._save_task: asyncio.Task[None] | None = None
         self._stop_requested = False
 
     # ------------------------------------------------------------------ events
     def event(self, kind: str, severity: str, message: str, data: Mapping[str, Any]) -> None:
         """Publish one event on the loop's event channel (never blocks)."""
-        self._seq += 1
+        # The sink stamps schema, site, loop and sequence number.
         self.sink.publish_event(
             self.name,
             {
-                "schema": "apc-gateway/event/1",
-                "site": self.config.site,
-                "loop": self.name,
-                "seq": self._seq,
                 "time": self.clock.wall(),
                 "kind": kind,
                 "severity": severity,
@@ -294,7 +289,8 @@ class ControlLoop:
         for i, (name, validator) in enumerate(
             zip(self.plan.outputs, self._validators, strict=True)
         ):
-            checked = validator.validate(reading.values[name], reading.finished)
+            # rate limits are in plant units per plant second
+            checked = validator.validate(reading.values[name], reading.finished * self.speed)
             y[i] = checked.value
             st.y[name] = checked.value
             st.quality[name] = checked.quality.name
@@ -469,12 +465,7 @@ class ControlLoop:
         st = self.status
         st.latency_ms = 1e3 * (self.clock.now() - t0)
         diag = self.controller.diagnostics if self.controller is not None else None
-        self._seq += 1
-        record = {
-            "schema": "apc-gateway/telemetry/1",
-            "site": self.config.site,
-            "loop": self.name,
-            "seq": self._seq,
+        record = {  # the cycle part of an apc-gateway/telemetry/1 record
             "time": self.clock.wall(),
             "cycle": st.cycles,
             "mode": st.mode.name,
@@ -492,9 +483,7 @@ class ControlLoop:
             "trace_p": _num(diag.trace_p) if diag else None,
             "resets": diag.resets if diag else 0,
             "latency_ms": st.latency_ms,
-            "jitter_ms": st.jitter_ms,
             "overruns": st.overruns,
-            "dropped": self.sink.dropped,
         }
         self.sink.publish_telemetry(self.name, record)
 
@@ -510,6 +499,9 @@ class ControlLoop:
             "comm_ok": st.comm_ok,
             "overruns": st.overruns,
             "missed": st.missed,
+            "jitter_ms": st.jitter_ms,
+            "latency_ms": st.latency_ms,
+            "telemetry_dropped": self.sink.dropped,
             "last_error": st.last_error,
             "faults": {k: v[0] for k, v in self.faults.active.items()},
             "y": dict(st.y),

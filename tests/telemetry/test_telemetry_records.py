@@ -7,7 +7,9 @@ import enum
 import json
 import math
 import re
+import subprocess
 import sys
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -16,7 +18,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from apc_gateway.fieldbus.base import Quality
-from apc_gateway.telemetry import records as R
+from apc_gateway.telemetry import records
 
 # --------------------------------------------------------------------------------------
 # a tiny JSON Schema (2020-12) validator for exactly the subset our schemas use
@@ -103,7 +105,7 @@ def validate(value: Any, schema: dict[str, Any]) -> list[str]:
 
 def wire(record: dict[str, Any]) -> Any:
     """What a subscriber decodes."""
-    return json.loads(R.encode(record))
+    return json.loads(records.encode(record))
 
 
 # --------------------------------------------------------------------------------------
@@ -127,7 +129,7 @@ def telemetry(**over: Any) -> dict[str, Any]:
         "dropped": 3,
     }
     fields.update(over)
-    return R.telemetry_record(**fields)
+    return records.telemetry_record(**fields)
 
 
 def event(**over: Any) -> dict[str, Any]:
@@ -142,45 +144,45 @@ def event(**over: Any) -> dict[str, Any]:
         "data": {"error": 0.8, "limit": 0.5},
     }
     fields.update(over)
-    return R.event_record(**fields)
+    return records.event_record(**fields)
 
 
 def test_records_validate_against_their_schemas() -> None:
-    assert validate(wire(telemetry()), R.TELEMETRY_JSON_SCHEMA) == []
-    assert validate(wire(event()), R.EVENT_JSON_SCHEMA) == []
-    assert validate(wire(event(data=None)), R.EVENT_JSON_SCHEMA) == []
+    assert validate(wire(telemetry()), records.TELEMETRY_JSON_SCHEMA) == []
+    assert validate(wire(event()), records.EVENT_JSON_SCHEMA) == []
+    assert validate(wire(event(data=None)), records.EVENT_JSON_SCHEMA) == []
 
 
 def test_required_lists_every_property() -> None:
-    for schema in (R.TELEMETRY_JSON_SCHEMA, R.EVENT_JSON_SCHEMA):
+    for schema in (records.TELEMETRY_JSON_SCHEMA, records.EVENT_JSON_SCHEMA):
         assert set(schema["required"]) == set(schema["properties"])
         assert schema["$schema"] == "https://json-schema.org/draft/2020-12/schema"
         json.dumps(schema)  # the schemas themselves are JSON
 
 
 def test_builders_emit_exactly_the_schema_fields() -> None:
-    assert list(telemetry()) == R.TELEMETRY_JSON_SCHEMA["required"]
-    assert list(event()) == R.EVENT_JSON_SCHEMA["required"]
-    assert telemetry()["schema"] == R.TELEMETRY_SCHEMA == "apc-gateway/telemetry/1"
-    assert event()["schema"] == R.EVENT_SCHEMA == "apc-gateway/event/1"
+    assert list(telemetry()) == records.TELEMETRY_JSON_SCHEMA["required"]
+    assert list(event()) == records.EVENT_JSON_SCHEMA["required"]
+    assert telemetry()["schema"] == records.TELEMETRY_SCHEMA == "apc-gateway/telemetry/1"
+    assert event()["schema"] == records.EVENT_SCHEMA == "apc-gateway/event/1"
 
 
 def test_validator_catches_what_the_schema_forbids() -> None:
     ok = wire(telemetry())
     missing = {k: v for k, v in ok.items() if k != "cycle"}
-    assert any("missing 'cycle'" in e for e in validate(missing, R.TELEMETRY_JSON_SCHEMA))
-    assert validate({**ok, "extra": 1}, R.TELEMETRY_JSON_SCHEMA)
-    assert validate({**ok, "mode": "RUN"}, R.TELEMETRY_JSON_SCHEMA)
-    assert validate({**ok, "seq": -1}, R.TELEMETRY_JSON_SCHEMA)
-    assert validate({**ok, "seq": True}, R.TELEMETRY_JSON_SCHEMA)
-    assert validate({**ok, "y": {"h1": "6"}}, R.TELEMETRY_JSON_SCHEMA)
-    assert validate({**ok, "quality": {"h1": "OK"}}, R.TELEMETRY_JSON_SCHEMA)
-    assert validate({**ok, "site": "a/b"}, R.TELEMETRY_JSON_SCHEMA)
-    assert validate({**ok, "schema": "apc-gateway/telemetry/2"}, R.TELEMETRY_JSON_SCHEMA)
+    assert any("missing 'cycle'" in e for e in validate(missing, records.TELEMETRY_JSON_SCHEMA))
+    assert validate({**ok, "extra": 1}, records.TELEMETRY_JSON_SCHEMA)
+    assert validate({**ok, "mode": "RUN"}, records.TELEMETRY_JSON_SCHEMA)
+    assert validate({**ok, "seq": -1}, records.TELEMETRY_JSON_SCHEMA)
+    assert validate({**ok, "seq": True}, records.TELEMETRY_JSON_SCHEMA)
+    assert validate({**ok, "y": {"h1": "6"}}, records.TELEMETRY_JSON_SCHEMA)
+    assert validate({**ok, "quality": {"h1": "OK"}}, records.TELEMETRY_JSON_SCHEMA)
+    assert validate({**ok, "site": "a/b"}, records.TELEMETRY_JSON_SCHEMA)
+    assert validate({**ok, "schema": "apc-gateway/telemetry/2"}, records.TELEMETRY_JSON_SCHEMA)
     ev = wire(event())
-    assert validate({**ev, "kind": "Fault!"}, R.EVENT_JSON_SCHEMA)
-    assert validate({**ev, "severity": "fatal"}, R.EVENT_JSON_SCHEMA)
-    assert validate({**ev, "data": []}, R.EVENT_JSON_SCHEMA)
+    assert validate({**ev, "kind": "Fault!"}, records.EVENT_JSON_SCHEMA)
+    assert validate({**ev, "severity": "fatal"}, records.EVENT_JSON_SCHEMA)
+    assert validate({**ev, "data": []}, records.EVENT_JSON_SCHEMA)
 
 
 def test_non_finite_numbers_become_null_and_still_validate() -> None:
@@ -196,8 +198,8 @@ def test_non_finite_numbers_become_null_and_still_validate() -> None:
     assert decoded["ysp"] == {"h1": None}
     assert decoded["u"] == {"v1": None}
     assert decoded["trace_p"] is None
-    assert validate(decoded, R.TELEMETRY_JSON_SCHEMA) == []
-    assert b"NaN" not in R.encode(rec) and b"Infinity" not in R.encode(rec)
+    assert validate(decoded, records.TELEMETRY_JSON_SCHEMA) == []
+    assert b"NaN" not in records.encode(rec) and b"Infinity" not in records.encode(rec)
 
 
 def test_numpy_and_enum_values_are_converted() -> None:
@@ -217,7 +219,7 @@ def test_numpy_and_enum_values_are_converted() -> None:
     assert decoded["quality"] == {"h1": "GOOD", "h2": "BAD"}
     assert decoded["y"] == {"h1": 1.5, "h2": None}
     assert type(rec["seq"]) is int and type(rec["y"]["h1"]) is float
-    assert validate(decoded, R.TELEMETRY_JSON_SCHEMA) == []
+    assert validate(decoded, records.TELEMETRY_JSON_SCHEMA) == []
 
 
 def test_encode_is_compact_utf8_and_converts_nested_numpy() -> None:
@@ -234,7 +236,7 @@ def test_encode_is_compact_utf8_and_converts_nested_numpy() -> None:
         "label": "Füllstand",
         "tuple": (1, 2.5),
     }
-    raw = R.encode(state)
+    raw = records.encode(state)
     assert b" " not in raw
     assert "Füllstand".encode() in raw
     assert json.loads(raw) == {
@@ -250,7 +252,7 @@ def test_encode_is_compact_utf8_and_converts_nested_numpy() -> None:
 @pytest.mark.parametrize("bad", [object(), {1: "x"}, {1.5}, b"bytes"])
 def test_encode_refuses_what_json_cannot_carry(bad: Any) -> None:
     with pytest.raises(TypeError):
-        R.encode({"x": bad})
+        records.encode({"x": bad})
 
 
 @pytest.mark.parametrize(
@@ -295,26 +297,26 @@ def test_event_record_rejects_values_outside_the_schema(over: dict[str, Any], ma
 
 
 def test_key_expressions() -> None:
-    assert R.telemetry_key("plant1", "tanks") == "apc/plant1/tanks/telemetry"
-    assert R.events_key("plant1", "tanks") == "apc/plant1/tanks/events"
-    assert R.alive_key("plant1", "tanks") == "apc/plant1/tanks/alive"
-    assert R.state_key("plant1", "tanks") == "apc/plant1/tanks/state"
-    assert R.telemetry_key(None, None) == "apc/*/*/telemetry"
-    assert R.events_key("plant1", None) == "apc/plant1/*/events"
+    assert records.telemetry_key("plant1", "tanks") == "apc/plant1/tanks/telemetry"
+    assert records.events_key("plant1", "tanks") == "apc/plant1/tanks/events"
+    assert records.alive_key("plant1", "tanks") == "apc/plant1/tanks/alive"
+    assert records.state_key("plant1", "tanks") == "apc/plant1/tanks/state"
+    assert records.telemetry_key(None, None) == "apc/*/*/telemetry"
+    assert records.events_key("plant1", None) == "apc/plant1/*/events"
     with pytest.raises(ValueError, match="stream"):
-        R.key_expr("a", "b", "metrics")
+        records.key_expr("a", "b", "metrics")
 
 
 @pytest.mark.parametrize("name", ["", "a/b", "a*", "a b", "$x", "ü", "a.b", None, 3])
 def test_invalid_names_are_refused_clearly(name: Any) -> None:
     with pytest.raises(ValueError, match="letters, digits"):
-        R.validate_name(name, "loop")
+        records.validate_name(name, "loop")
 
 
-def test_records_module_imports_no_messaging_library() -> None:
-    source = open(R.__file__, encoding="utf-8").read()
-    assert "import zenoh" not in source and "from zenoh" not in source
-    assert "apc_gateway.telemetry.records" in sys.modules
+def test_the_wire_contract_imports_no_messaging_library() -> None:
+    code = "import sys, apc_gateway.telemetry.records; print('zenoh' in sys.modules)"
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=30)
+    assert proc.stdout.strip() == "False", proc.stderr
 
 
 _names = st.from_regex(r"[A-Za-z0-9_-]{1,12}", fullmatch=True)
@@ -327,7 +329,7 @@ _signals = st.dictionaries(st.text(min_size=1, max_size=8), _values, max_size=4)
     site=_names,
     loop=_names,
     seq=st.integers(0, 2**40),
-    mode=st.sampled_from(R.MODES),
+    mode=st.sampled_from(records.MODES),
     y=_signals,
     u=_signals,
     q=st.dictionaries(st.text(min_size=1, max_size=8), st.sampled_from(list(Quality)), max_size=4),
@@ -345,7 +347,7 @@ def test_any_generated_telemetry_record_validates(
     trace: Any,
     latency: float,
 ) -> None:
-    rec = R.telemetry_record(
+    rec = records.telemetry_record(
         site=site,
         loop=loop,
         seq=seq,
@@ -363,21 +365,32 @@ def test_any_generated_telemetry_record_validates(
         overruns=0,
         dropped=0,
     )
-    assert validate(wire(rec), R.TELEMETRY_JSON_SCHEMA) == []
+    assert validate(wire(rec), records.TELEMETRY_JSON_SCHEMA) == []
 
 
 @settings(max_examples=60, deadline=None)
 @given(
     kind=st.from_regex(r"[a-z][a-z0-9_]{0,15}", fullmatch=True),
-    severity=st.sampled_from(R.SEVERITIES),
+    severity=st.sampled_from(records.SEVERITIES),
     message=st.text(max_size=40),
     data=st.dictionaries(st.text(max_size=6), _values, max_size=4),
 )
 def test_any_generated_event_validates(
     kind: str, severity: str, message: str, data: dict[str, Any]
 ) -> None:
-    rec = R.event_record(
+    rec = records.event_record(
         site="s", loop="l", seq=1, time=1.7e9, kind=kind, severity=severity, message=message,
         data=data,
     )  # fmt: skip
-    assert validate(wire(rec), R.EVENT_JSON_SCHEMA) == []
+    assert validate(wire(rec), records.EVENT_JSON_SCHEMA) == []
+
+
+def test_the_documented_examples_and_fields_match_the_schemas() -> None:
+    doc = (Path(__file__).parents[2] / "docs" / "telemetry.md").read_text(encoding="utf-8")
+    examples = [json.loads(block) for block in re.findall(r"```json\n(.*?)```", doc, re.S)]
+    by_schema = {ex["schema"]: ex for ex in examples}
+    assert validate(by_schema[records.TELEMETRY_SCHEMA], records.TELEMETRY_JSON_SCHEMA) == []
+    assert validate(by_schema[records.EVENT_SCHEMA], records.EVENT_JSON_SCHEMA) == []
+    for schema in (records.TELEMETRY_JSON_SCHEMA, records.EVENT_JSON_SCHEMA):
+        for name in schema["properties"]:
+            assert f"`{name}`" in doc, f"docs/telemetry.md does not describe {name!r}"

@@ -1,0 +1,204 @@
+"""The composition root of the gateway service: the one place that picks concrete classes.
+
+It builds, for each loop file, a fieldbus adapter (Modbus TCP), a telemetry sink (Zenoh,
+one session per distinct transport setting) and a :class:`~apc_gateway.runtime.ControlLoop`,
+runs the loops concurrently, and shuts them all down on SIGTERM/SIGINT. A loop that fails
+is logged and restarted after a pause; it never stops the others.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import signal
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+from apc_gateway.config.models import LoopConfig, Register, TelemetryConfig
+from apc_gateway.fieldbus.base import FieldbusAdapter
+from apc_gateway.runtime import ControlLoop, LoopStatus, SignalPlan
+from apc_gateway.runtime.plan import HEARTBEAT, MODE, applied_signal, setpoint_signal
+from apc_gateway.telemetry.base import NullSink, TelemetrySink
+
+__all__ = ["LoopSpec", "build_adapter", "build_sinks", "run_service", "state_path_for"]
+
+_log = logging.getLogger(__name__)
+
+_RESTART_DELAY_S = 5.0
+
+
+@dataclass(frozen=True)
+class LoopSpec:
+    """A validated loop file and where it came from."""
+
+    config: LoopConfig
+    path: Path
+
+
+def _modbus_locations(cfg: LoopConfig) -> dict[str, Register]:
+    where: dict[str, Register] = {}
+    for o in cfg.outputs:
+        assert o.modbus is not None  # checked by the config validation
+        where[o.name] = o.modbus
+        if o.setpoint_modbus is not None:
+            where[setpoint_signal(o.name)] = o.setpoint_modbus
+    for i in cfg.inputs:
+        assert i.modbus is not None
+        where[i.name] = i.modbus
+        if i.applied_modbus is not None:
+            where[applied_signal(i.name)] = i.applied_modbus
+    if cfg.mode.modbus is not None:
+        where[MODE] = cfg.mode.modbus
+    if cfg.heartbeat is not None and cfg.heartbeat.modbus is not None:
+        where[HEARTBEAT] = cfg.heartbeat.modbus
+    return where
+
+
+def build_adapter(cfg: LoopConfig) -> FieldbusAdapter:
+    """The fieldbus adapter of a loop file (reads and writes of its signal plan)."""
+    plan = SignalPlan.from_config(cfg)
+    if cfg.plant.protocol == "modbus":
+        from apc_gateway.fieldbus.modbus import ModbusAdapter, ModbusPoint, ModbusSettings
+
+        where = _modbus_locations(cfg)
+        reads = [ModbusPoint(name, where[name]) for name in plan.reads]
+        writes = [ModbusPoint(name, where[name]) for name in plan.writes]
+        return ModbusAdapter(ModbusSettings.from_config(cfg.plant), reads, writes)
+    raise ValueError(f"{cfg.name}: unsupported protocol {cfg.plant.protocol!r}")
+
+
+def _sink_key(site: str, t: TelemetryConfig) -> tuple[object, ...]:
+    return (site, t.mode, tuple(t.connect), tuple(t.listen), t.multicast_scouting)
+
+
+def build_sinks(configs: Sequence[LoopConfig]) -> dict[str, TelemetrySink]:
+    """One Zenoh session per distinct (site, transport) setting; loop name -> sink.
+
+    Raises
+    ------
+    apc_gateway.telemetry.zenoh_sink.TelemetryError
+        When a session cannot be opened (e.g. the listen port is taken).
+    """
+    sinks: dict[tuple[object, ...], TelemetrySink] = {}
+    by_loop: dict[str, TelemetrySink] = {}
+    try:
+        for cfg in configs:
+            t = cfg.telemetry
+            if not t.enabled:
+                by_loop[cfg.name] = NullSink()
+                continue
+            key = _sink_key(cfg.site, t)
+            if key not in sinks:
+                from apc_gateway.telemetry.zenoh_sink import ZenohSettings, ZenohSink
+
+                settings = ZenohSettings(
+                    mode=t.mode,
+                    connect=tuple(t.connect),
+                    listen=tuple(t.listen),
+                    multicast_scouting=t.multicast_scouting,
+                    site=cfg.site,
+                )
+                sinks[key] = ZenohSink(settings, queue_size=t.queue_size)
+            by_loop[cfg.name] = sinks[key]
+    except BaseException:
+        for sink in sinks.values():
+            sink.close()
+        raise
+    return by_loop
+
+
+def state_path_for(spec: LoopSpec, state_dir: Path | None) -> Path | None:
+    """Where a loop's state lives: ``state_dir/<file name>`` or next to the loop file."""
+    p = spec.config.persistence.path
+    if p is None:
+        return None if state_dir is None else state_dir / f"{spec.config.name}.json"
+    path = Path(p)
+    if state_dir is not None:
+        return state_dir / path.name
+    return path if path.is_absolute() else spec.path.parent / path
+
+
+async def _supervise(loop_factory: Callable[[], ControlLoop], stop: asyncio.Event) -> None:
+    """Run a loop; if it dies (a defect), log it and start a fresh one after a pause."""
+    while not stop.is_set():
+        loop = loop_factory()
+        try:
+            await loop.run(stop)
+        except Exception:
+            _log.exception("%s: the loop failed; restarting in %.0f s", loop.name, _RESTART_DELAY_S)
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(stop.wait(), _RESTART_DELAY_S)
+        else:
+            return
+
+
+async def run_service(
+    specs: Sequence[LoopSpec],
+    *,
+    stop: asyncio.Event,
+    speed: float = 1.0,
+    state_dir: Path | None = None,
+    telemetry: bool = True,
+    on_cycle: Callable[[str, LoopStatus], None] | None = None,
+    loops_out: list[ControlLoop] | None = None,
+) -> None:
+    """Run every loop until ``stop`` is set; each shuts down cleanly.
+
+    Parameters
+    ----------
+    specs : sequence of LoopSpec
+    stop : asyncio.Event
+        Set it to stop (the CLI sets it on SIGTERM/SIGINT).
+    speed : float
+        Plant seconds per wall second (emulated plants at ``--speed``).
+    state_dir : Path, optional
+        Directory for the persisted states (e.g. systemd's StateDirectory).
+    telemetry : bool
+        ``False`` disables every sink.
+    on_cycle : callable, optional
+        ``on_cycle(loop_name, status)`` after every cycle of every loop.
+    loops_out : list, optional
+        Receives the :class:`ControlLoop` objects (tests, demo).
+    """
+    configs = [s.config for s in specs]
+    sinks = build_sinks(configs) if telemetry else {c.name: NullSink() for c in configs}
+    try:
+        tasks = []
+        for spec in specs:
+            cfg = spec.config
+
+            def factory(spec: LoopSpec = spec, cfg: LoopConfig = cfg) -> ControlLoop:
+                callback = None if on_cycle is None else (lambda st, n=cfg.name: on_cycle(n, st))
+                loop = ControlLoop(
+                    cfg,
+                    build_adapter(cfg),
+                    sinks[cfg.name],
+                    speed=speed,
+                    state_path=state_path_for(spec, state_dir),
+                    on_cycle=callback,
+                )
+                if loops_out is not None:
+                    loops_out.append(loop)
+                return loop
+
+            tasks.append(asyncio.create_task(_supervise(factory, stop), name=cfg.name))
+        await asyncio.gather(*tasks)
+    finally:
+        for sink in {id(s): s for s in sinks.values()}.values():
+            sink.close()
+
+
+def install_stop_handlers(stop: asyncio.Event) -> None:
+    """Set ``stop`` on SIGTERM and SIGINT (a second signal is ignored while stopping)."""
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        with contextlib.suppress(NotImplementedError, RuntimeError):
+            loop.add_signal_handler(sig, _on_signal, sig, stop)
+
+
+def _on_signal(sig: signal.Signals, stop: asyncio.Event) -> None:
+    if not stop.is_set():
+        _log.info("received %s: stopping", sig.name)
+    stop.set()
