@@ -166,10 +166,13 @@ async def run_service(
     sinks = build_sinks(configs) if telemetry else {c.name: NullSink() for c in configs}
     try:
         tasks = []
-        for spec in specs:
+        for index, spec in enumerate(specs):
             cfg = spec.config
+            phase = index / len(specs)  # spread the loops' requests over the period
 
-            def factory(spec: LoopSpec = spec, cfg: LoopConfig = cfg) -> ControlLoop:
+            def factory(
+                spec: LoopSpec = spec, cfg: LoopConfig = cfg, phase: float = phase
+            ) -> ControlLoop:
                 callback = None if on_cycle is None else (lambda st, n=cfg.name: on_cycle(n, st))
                 loop = ControlLoop(
                     cfg,
@@ -178,6 +181,7 @@ async def run_service(
                     speed=speed,
                     state_path=state_path_for(spec, state_dir),
                     on_cycle=callback,
+                    phase=phase,
                 )
                 if loops_out is not None:
                     loops_out.append(loop)

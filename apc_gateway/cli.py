@@ -111,6 +111,16 @@ def _build_parser() -> argparse.ArgumentParser:
     ctrl.add_argument("--samples", type=_positive_int, default=5000, help="timed steps per case")
     ctrl.add_argument("--no-mpc", action="store_true", help="skip the OSQP reference MPC")
     ctrl.add_argument("--json", action="store_true", help="print one JSON object")
+    gw = bsub.add_parser("gateway", help="N tank loops against emulators at 100 ms")
+    gw.add_argument(
+        "--loops",
+        type=_positive_int,
+        action="append",
+        help="loop count of a run (repeatable; default 1, 10 and 100)",
+    )
+    gw.add_argument("--duration", type=_positive_float, default=15.0, help="measured s per run")
+    gw.add_argument("--no-telemetry", action="store_true", help="no Zenoh session")
+    gw.add_argument("--json", action="store_true", help="print one JSON object")
     return parser
 
 
@@ -246,6 +256,9 @@ def _cmd_tail(args: argparse.Namespace) -> int:
         )
     except KeyboardInterrupt:
         return 0
+    except ValueError as exc:  # e.g. a --site or --loop that is not a valid name
+        print(f"apc-gateway tail: {exc}", file=sys.stderr)
+        return 2
     except RuntimeError as exc:
         print(f"apc-gateway tail: {exc}", file=sys.stderr)
         return 1
@@ -278,6 +291,45 @@ def _cmd_bench_controller(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_bench_gateway(args: argparse.Namespace) -> int:
+    from apc_gateway.bench.gateway import run_gateway_bench
+
+    counts = tuple(args.loops or (1, 10, 100))
+    runs = run_gateway_bench(counts, args.duration, telemetry=not args.no_telemetry)
+    if args.json:
+        print(json.dumps({"runs": [r.as_json() for r in runs]}))
+        return 0
+    print("N tank loops in AUTO against N emulators (child process), period 100 ms;")
+    print("latency = read -> compute -> write of one cycle; raw RTT = bare-socket Modbus request")
+    head = (
+        "loops",
+        "cycles",
+        "req/cyc",
+        "lat p50",
+        "lat p99",
+        "jit p99",
+        "missed",
+        "CPU",
+        "raw RTT",
+        "raw b2b",
+        "lat/raw",
+    )
+    print(
+        "{:>5s} {:>7s} {:>7s} {:>8s} {:>8s} {:>8s} {:>6s} {:>6s} {:>8s} {:>8s} {:>7s}".format(*head)
+    )
+    for r in runs:
+        print(
+            f"{r.loops:5d} {r.cycles:7d} {r.requests_per_cycle:7.2f} {r.latency_p50_ms:8.3f} "
+            f"{r.latency_p99_ms:8.3f} {r.jitter_p99_ms:8.3f} {r.missed_cycles:6d} "
+            f"{r.cpu_share:6.3f} {r.raw_rtt_p50_ms:8.3f} {r.raw_rtt_back_to_back_p50_ms:8.3f} "
+            f"{r.latency_p50_ms / r.raw_rtt_p50_ms:7.2f}"
+        )
+    print("(ms; raw RTT = one bare request paced at the period during the run, raw b2b =")
+    print(" back to back before it; lat/raw = cycle latency in raw round trips; CPU = this")
+    print(" process's CPU seconds per wall second)")
+    return 0
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the command line; return the exit code."""
     parser = _build_parser()
@@ -303,6 +355,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         return commands[args.command](args)
     if args.command == "bench" and args.bench == "controller":
         return _cmd_bench_controller(args)
+    if args.command == "bench" and args.bench == "gateway":
+        return _cmd_bench_gateway(args)
     print(f"apc-gateway: unknown command {args.command!r}", file=sys.stderr)
     return 2
 

@@ -3,6 +3,7 @@
 from .loader import ConfigError, config_json_schema, load_loop_config, load_loop_configs
 from .models import (
     AdaptationConfig,
+    CommandsConfig,
     ControllerConfig,
     DriverConfig,
     HeartbeatConfig,
@@ -10,15 +11,19 @@ from .models import (
     LoopConfig,
     ModbusPlant,
     ModeConfig,
+    OpcUaPlant,
+    OpcUaSecurity,
     OutputSignal,
     PersistenceConfig,
     PriorModel,
     Register,
+    SecretRef,
     TelemetryConfig,
 )
 
 __all__ = [
     "AdaptationConfig",
+    "CommandsConfig",
     "ConfigError",
     "ControllerConfig",
     "DriverConfig",
@@ -27,10 +32,13 @@ __all__ = [
     "LoopConfig",
     "ModbusPlant",
     "ModeConfig",
+    "OpcUaPlant",
+    "OpcUaSecurity",
     "OutputSignal",
     "PersistenceConfig",
     "PriorModel",
     "Register",
+    "SecretRef",
     "TelemetryConfig",
     "config_json_schema",
     "load_loop_config",

@@ -25,7 +25,9 @@ class ConfigError(ValueError):
 
 def _key_path(loc: tuple[int | str, ...]) -> str:
     parts: list[str] = []
-    for item in loc:
+    for k, item in enumerate(loc):
+        if k > 0 and loc[k - 1] == "plant" and item in ("modbus", "opcua"):
+            continue  # the tag of the protocol union, not a key of the file
         if isinstance(item, int):
             parts.append(f"[{item}]")
         elif item in ("function-after", "function-before") or str(item).startswith(
@@ -59,6 +61,10 @@ def _describe(err: dict) -> str:
         bound = ctx.get(key)
         shown = f"{bound:g}" if isinstance(bound, int | float) else str(bound)
         return f"must be {op} {shown}{got}"
+    if kind == "union_tag_invalid":
+        return f"protocol must be one of {ctx.get('expected_tags')}, got {ctx.get('tag')!r}"
+    if kind == "union_tag_not_found":
+        return "protocol is missing (modbus or opcua)"
     if kind == "extra_forbidden":
         return "unknown key (check the spelling)"
     if kind == "missing":

@@ -16,6 +16,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator, model_valida
 
 __all__ = [
     "AdaptationConfig",
+    "CommandsConfig",
     "ControllerConfig",
     "DriverConfig",
     "HeartbeatConfig",
@@ -23,10 +24,13 @@ __all__ = [
     "LoopConfig",
     "ModbusPlant",
     "ModeConfig",
+    "OpcUaPlant",
+    "OpcUaSecurity",
     "OutputSignal",
     "PersistenceConfig",
     "PriorModel",
     "Register",
+    "SecretRef",
     "TelemetryConfig",
 ]
 
@@ -158,6 +162,67 @@ class ModbusPlant(_Model):
         return self
 
 
+class SecretRef(_Model):
+    """Where a secret lives: a file (mode 0600 or stricter) or an environment variable.
+
+    Secrets never live in the loop file itself.
+    """
+
+    file: Annotated[str, Field(min_length=1)] | None = None
+    env: Annotated[str, Field(pattern=r"^[A-Za-z_][A-Za-z0-9_]*$")] | None = None
+
+    @model_validator(mode="after")
+    def _one(self) -> SecretRef:
+        if (self.file is None) == (self.env is None):
+            raise ValueError("give exactly one of 'file' or 'env'")
+        return self
+
+
+class OpcUaSecurity(_Model):
+    """Secure channel and user of an OPC UA connection."""
+
+    policy: Literal["Basic256Sha256"] = "Basic256Sha256"
+    mode: Literal["Sign", "SignAndEncrypt"] = "SignAndEncrypt"
+    certificate: Annotated[str, Field(min_length=1)]
+    private_key: SecretRef
+    server_certificate: Annotated[str, Field(min_length=1)] | None = None
+    trust_dir: Annotated[str, Field(min_length=1)] | None = None
+    username: Annotated[str, Field(min_length=1)] | None = None
+    password: SecretRef | None = None
+    application_uri: Annotated[str, Field(min_length=1)] = "urn:apc-gateway:client"
+
+    @model_validator(mode="after")
+    def _trust(self) -> OpcUaSecurity:
+        if (self.server_certificate is None) == (self.trust_dir is None):
+            raise ValueError(
+                "give exactly one of 'server_certificate' (pinned) or 'trust_dir' (trust store)"
+            )
+        if (self.username is None) != (self.password is None):
+            raise ValueError("'username' and 'password' go together")
+        return self
+
+
+class OpcUaPlant(_Model):
+    """Connection to an OPC UA server (the PLC)."""
+
+    protocol: Literal["opcua"]
+    endpoint: Annotated[str, Field(pattern=r"^opc\.tcp://[^/\s]+(/\S*)?$")]
+    namespace_uri: Annotated[str, Field(min_length=1)] | None = None
+    timeout_s: PositiveFloat = 1.0
+    reconnect_initial_s: PositiveFloat = 0.2
+    reconnect_max_s: PositiveFloat = 10.0
+    security: OpcUaSecurity | None = None
+    require_security: bool = False
+
+    @model_validator(mode="after")
+    def _checks(self) -> OpcUaPlant:
+        if self.reconnect_max_s < self.reconnect_initial_s:
+            raise ValueError("reconnect_max_s must be >= reconnect_initial_s")
+        if self.require_security and self.security is None:
+            raise ValueError("require_security = true needs a [plant.security] section")
+        return self
+
+
 class ModeConfig(_Model):
     """The PLC's mode register and the mode rules."""
 
@@ -239,8 +304,24 @@ class PersistenceConfig(_Model):
     every_cycles: Annotated[int, Field(ge=1)] = 60
 
 
+class CommandsConfig(_Model):
+    """Operator commands over Zenoh (``apc/<site>/<loop>/cmd/...``); off by default."""
+
+    enabled: bool = False
+    allowed_modes: list[Literal["MONITOR", "MANUAL", "AUTO", "HOLD"]] = [
+        "MONITOR",
+        "MANUAL",
+        "AUTO",
+        "HOLD",
+    ]
+
+
 class TelemetryConfig(_Model):
-    """Zenoh telemetry (loopback-only by default)."""
+    """Zenoh telemetry (loopback-only by default).
+
+    ``config_file`` names a Zenoh JSON5 configuration (TLS, access control) that is loaded
+    first; the keys here then override its mode, endpoints and scouting.
+    """
 
     enabled: bool = True
     mode: Literal["peer", "client"] = "peer"
@@ -248,6 +329,8 @@ class TelemetryConfig(_Model):
     listen: list[str] = ["tcp/127.0.0.1:7447"]
     multicast_scouting: bool = False
     queue_size: Annotated[int, Field(ge=1, le=1_000_000)] = 1000
+    config_file: Annotated[str, Field(min_length=1)] | None = None
+    commands: CommandsConfig = CommandsConfig()
 
 
 class LoopConfig(_Model):
@@ -256,7 +339,7 @@ class LoopConfig(_Model):
     name: Annotated[str, Field(pattern=_NAME)]
     site: Annotated[str, Field(pattern=_NAME)] = "site"
     period_s: Annotated[float, Field(gt=0, le=3600, allow_inf_nan=False)]
-    plant: ModbusPlant
+    plant: Annotated[ModbusPlant | OpcUaPlant, Field(discriminator="protocol")]
     outputs: Annotated[list[OutputSignal], Field(min_length=1, max_length=64)]
     inputs: Annotated[list[InputSignal], Field(min_length=1, max_length=64)]
     mode: ModeConfig = ModeConfig()
@@ -286,6 +369,8 @@ class LoopConfig(_Model):
             )
         if self.plant.protocol == "modbus":
             _check_modbus_points(self)
+        else:
+            _check_opcua_nodes(self)
         return self
 
 
@@ -321,6 +406,39 @@ def _check_modbus_points(cfg: LoopConfig) -> None:
     for a, b in itertools.pairwise(spans):
         if a[0] == b[0] and b[1] < a[2]:
             raise ValueError(f"{b[3]}: overlaps {a[3]} ({a[0]} address {b[1]})")
+
+
+def _check_opcua_nodes(cfg: LoopConfig) -> None:
+    for i, o in enumerate(cfg.outputs):
+        if o.node is None:
+            raise ValueError(f"outputs[{i}].node: an OPC UA loop needs a node id")
+    for i, inp in enumerate(cfg.inputs):
+        if inp.node is None:
+            raise ValueError(f"inputs[{i}].node: an OPC UA loop needs a node id")
+    seen: dict[str, str] = {}
+    for where, node in _nodes(cfg):
+        if node in seen and not (
+            where.endswith("applied_node") or seen[node].endswith("applied_node")
+        ):
+            raise ValueError(f"{where}: node {node!r} is also {seen[node]}")
+        seen.setdefault(node, where)
+
+
+def _nodes(cfg: LoopConfig) -> list[tuple[str, str]]:
+    out: list[tuple[str, str]] = []
+    for i, o in enumerate(cfg.outputs):
+        for key in ("node", "setpoint_node"):
+            if getattr(o, key):
+                out.append((f"outputs[{i}].{key}", getattr(o, key)))
+    for i, inp in enumerate(cfg.inputs):
+        for key in ("node", "applied_node"):
+            if getattr(inp, key):
+                out.append((f"inputs[{i}].{key}", getattr(inp, key)))
+    if cfg.mode.node:
+        out.append(("mode.node", cfg.mode.node))
+    if cfg.heartbeat and cfg.heartbeat.node:
+        out.append(("heartbeat.node", cfg.heartbeat.node))
+    return out
 
 
 def _registers(cfg: LoopConfig) -> list[tuple[str, Register]]:

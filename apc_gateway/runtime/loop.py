@@ -110,6 +110,9 @@ class ControlLoop:
         Persistence file; overrides ``config.persistence.path``.
     on_cycle : callable, optional
         Called with the :class:`LoopStatus` after every cycle (systemd watchdog, tests).
+    phase : float
+        Delay of the first deadline as a fraction of the period, in ``[0, 1)``, so that
+        many loops in one process spread their requests over the period.
     """
 
     def __init__(
@@ -122,6 +125,7 @@ class ControlLoop:
         speed: float = 1.0,
         state_path: Path | None = None,
         on_cycle: Callable[[LoopStatus], None] | None = None,
+        phase: float = 0.0,
     ) -> None:
         if not (math.isfinite(speed) and speed > 0):
             raise ValueError(f"speed must be > 0, got {speed!r}")
@@ -136,6 +140,9 @@ class ControlLoop:
         if state_path is None and config.persistence.path is not None:
             state_path = Path(config.persistence.path)
         self.state_path = state_path
+        if not 0.0 <= phase < 1.0:
+            raise ValueError(f"phase must be in [0, 1), got {phase!r}")
+        self.phase = phase
         self.on_cycle = on_cycle
         self.status = LoopStatus(mode=Mode[config.mode.initial])
         self.modes = ModeMachine(Mode[config.mode.initial], config.mode.bad_cycles_to_hold)
@@ -196,7 +203,9 @@ class ControlLoop:
     async def run(self, stop: asyncio.Event) -> None:
         """Run cycles until ``stop`` is set, then shut down (outputs, state, connection)."""
         self.sink.register_loop(self.name, self.snapshot)
-        schedule = PeriodicSchedule(self.wall_period, self.clock.now())
+        schedule = PeriodicSchedule(
+            self.wall_period, self.clock.now() + self.phase * self.wall_period
+        )
         try:
             with contextlib.suppress(FieldbusError):
                 await self.adapter.connect()

@@ -10,7 +10,7 @@ Events are highlighted (colour on a terminal, ``***`` otherwise); a gap in a str
 ``seq`` is shown as ``[n missed]``. Samples arrive on zenoh threads and are handed to
 the asyncio loop with ``loop.call_soon_threadsafe``; parsing and printing happen there.
 
-For the command line: run :func:`tail` with :func:`asyncio.run`; settings from
+For the command line: ``return asyncio.run(tail(...))`` (an exit status); settings from
 ``ZenohSettings.loopback_client(port)`` or ``ZenohSettings(mode="client",
 connect=(endpoint,))`` (:mod:`apc_gateway.telemetry.zenoh_sink`).
 """
@@ -165,7 +165,8 @@ async def tail(
     Returns
     -------
     int
-        Number of telemetry records and events printed.
+        Exit status for the command line: 0 (it stopped after `max_records` or
+        `duration`). Errors raise instead.
 
     Raises
     ------
@@ -256,4 +257,4 @@ async def tail(
             emit(f"# {overflow} samples dropped: printing could not keep up")
     finally:
         listener.close()
-    return printed
+    return 0

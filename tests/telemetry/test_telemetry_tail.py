@@ -44,8 +44,7 @@ async def test_tail_prints_records_from_a_real_publisher(
             )
 
     await asyncio.wait_for(_publish_until(task, publish), 10.0)
-    printed = await task
-    assert printed == 6
+    assert await task == 0  # an exit status
     lines = out.getvalue().splitlines()
     assert lines[0].startswith(f"# tail apc/{SITE}/*/telemetry apc/{SITE}/*/events")
     alive = [ln for ln in lines if " ALIVE " in ln]
@@ -78,7 +77,7 @@ async def test_tail_filters_by_loop_and_shows_loops_going(
         sink.publish_telemetry("drone", make_cycle(k, mode="HOLD"))
         await asyncio.sleep(0.02)
     sink.unregister_loop("drone")
-    assert await asyncio.wait_for(task, 5.0) == 3
+    assert await asyncio.wait_for(task, 5.0) == 0
     lines = out.getvalue().splitlines()[1:]
     assert not any("tanks" in ln for ln in lines)
     assert sum(" HOLD " in ln for ln in lines) == 3
@@ -98,8 +97,9 @@ async def test_tail_stops_after_duration_and_reports_malformed_samples(
     client.put(f"apc/{SITE}/rogue/telemetry", b"{not json")
     client.put(f"apc/{SITE}/rogue/events", b"[1, 2]")
     sink.publish_event("tanks", {"kind": "fault", "severity": "error", "message": "boom"})
-    assert await asyncio.wait_for(task, 5.0) == 1
+    assert await asyncio.wait_for(task, 5.0) == 0
     text = out.getvalue()
+    assert sum(" EVENT " in ln for ln in text.splitlines()) == 1
     assert f"?? malformed telemetry sample from {SITE}/rogue" in text
     assert "?? malformed events sample" in text and "not a JSON object" in text
     assert "\x1b[31;1merror fault: boom\x1b[0m" in text
