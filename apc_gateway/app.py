@@ -56,8 +56,12 @@ def _modbus_locations(cfg: LoopConfig) -> dict[str, Register]:
     return where
 
 
-def build_adapter(cfg: LoopConfig) -> FieldbusAdapter:
-    """The fieldbus adapter of a loop file (reads and writes of its signal plan)."""
+def build_adapter(cfg: LoopConfig, base_dir: Path = Path()) -> FieldbusAdapter:
+    """The fieldbus adapter of a loop file (reads and writes of its signal plan).
+
+    ``base_dir`` resolves relative paths in the file (certificates, secret files): the
+    loop file's directory.
+    """
     plan = SignalPlan.from_config(cfg)
     if cfg.plant.protocol == "modbus":
         from apc_gateway.fieldbus.modbus import ModbusAdapter, ModbusPoint, ModbusSettings
@@ -66,7 +70,36 @@ def build_adapter(cfg: LoopConfig) -> FieldbusAdapter:
         reads = [ModbusPoint(name, where[name]) for name in plan.reads]
         writes = [ModbusPoint(name, where[name]) for name in plan.writes]
         return ModbusAdapter(ModbusSettings.from_config(cfg.plant), reads, writes)
+    if cfg.plant.protocol == "opcua":
+        from apc_gateway.fieldbus.opcua import OpcUaAdapter, OpcUaPoint
+
+        nodes = _opcua_nodes(cfg)
+        return OpcUaAdapter(
+            cfg.plant,
+            [OpcUaPoint(name, nodes[name]) for name in plan.reads],
+            [OpcUaPoint(name, nodes[name]) for name in plan.writes],
+            base_dir=base_dir,
+        )
     raise ValueError(f"{cfg.name}: unsupported protocol {cfg.plant.protocol!r}")
+
+
+def _opcua_nodes(cfg: LoopConfig) -> dict[str, str]:
+    where: dict[str, str] = {}
+    for o in cfg.outputs:
+        assert o.node is not None  # checked by the config validation
+        where[o.name] = o.node
+        if o.setpoint_node is not None:
+            where[setpoint_signal(o.name)] = o.setpoint_node
+    for i in cfg.inputs:
+        assert i.node is not None
+        where[i.name] = i.node
+        if i.applied_node is not None:
+            where[applied_signal(i.name)] = i.applied_node
+    if cfg.mode.node is not None:
+        where[MODE] = cfg.mode.node
+    if cfg.heartbeat is not None and cfg.heartbeat.node is not None:
+        where[HEARTBEAT] = cfg.heartbeat.node
+    return where
 
 
 def _sink_key(site: str, t: TelemetryConfig) -> tuple[object, ...]:
@@ -176,7 +209,7 @@ async def run_service(
                 callback = None if on_cycle is None else (lambda st, n=cfg.name: on_cycle(n, st))
                 loop = ControlLoop(
                     cfg,
-                    build_adapter(cfg),
+                    build_adapter(cfg, spec.path.parent),
                     sinks[cfg.name],
                     speed=speed,
                     state_path=state_path_for(spec, state_dir),
