@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import enum
 import math
-from dataclasses import dataclass
 
 import numpy as np
 from scipy.linalg import blas, lapack
@@ -45,7 +44,6 @@ class LawStatus(enum.IntEnum):
     """``H`` is zero or not finite: the previous input is kept."""
 
 
-@dataclass(frozen=True, eq=False)
 class LawFactor:
     """A factorisation of ``H`` that solves eq. (28) for any right-hand side.
 
@@ -61,10 +59,14 @@ class LawFactor:
     status : LawStatus
     """
 
-    W: np.ndarray
-    anchored: bool
-    rcond: float
-    status: LawStatus
+    __slots__ = ("W", "anchored", "rcond", "status")
+
+    def __init__(self, W: np.ndarray, anchored: bool, rcond: float, status: LawStatus) -> None:
+        # a plain slotted class: it is built every sample while the model adapts
+        self.W = W
+        self.anchored = anchored
+        self.rcond = rcond
+        self.status = status
 
     def solve(self, H: np.ndarray, rhs: np.ndarray, u_prev: np.ndarray) -> np.ndarray:
         """Return ``u``, shape ``(s,)``; finite whenever ``rhs`` and ``u_prev`` are."""
