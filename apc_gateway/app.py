@@ -15,8 +15,9 @@ import signal
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
-from apc_gateway.config.models import LoopConfig, Register, TelemetryConfig
+from apc_gateway.config.models import LoopConfig, TelemetryConfig
 from apc_gateway.fieldbus.base import FieldbusAdapter
 from apc_gateway.runtime import ControlLoop, LoopStatus, SignalPlan
 from apc_gateway.runtime.plan import HEARTBEAT, MODE, applied_signal, setpoint_signal
@@ -37,22 +38,26 @@ class LoopSpec:
     path: Path
 
 
-def _modbus_locations(cfg: LoopConfig) -> dict[str, Register]:
-    where: dict[str, Register] = {}
+def _locations(cfg: LoopConfig, kind: str) -> dict[str, Any]:
+    """Signal name -> where it lives: ``kind`` "modbus" (a Register) or "node" (a node id).
+
+    The config's keys are ``modbus``/``setpoint_modbus``/``applied_modbus`` and
+    ``node``/``setpoint_node``/``applied_node``; validation made sure the ones the
+    protocol needs are present.
+    """
+    where: dict[str, Any] = {}
     for o in cfg.outputs:
-        assert o.modbus is not None  # checked by the config validation
-        where[o.name] = o.modbus
-        if o.setpoint_modbus is not None:
-            where[setpoint_signal(o.name)] = o.setpoint_modbus
+        where[o.name] = getattr(o, kind)
+        if getattr(o, f"setpoint_{kind}") is not None:
+            where[setpoint_signal(o.name)] = getattr(o, f"setpoint_{kind}")
     for i in cfg.inputs:
-        assert i.modbus is not None
-        where[i.name] = i.modbus
-        if i.applied_modbus is not None:
-            where[applied_signal(i.name)] = i.applied_modbus
-    if cfg.mode.modbus is not None:
-        where[MODE] = cfg.mode.modbus
-    if cfg.heartbeat is not None and cfg.heartbeat.modbus is not None:
-        where[HEARTBEAT] = cfg.heartbeat.modbus
+        where[i.name] = getattr(i, kind)
+        if getattr(i, f"applied_{kind}") is not None:
+            where[applied_signal(i.name)] = getattr(i, f"applied_{kind}")
+    if getattr(cfg.mode, kind) is not None:
+        where[MODE] = getattr(cfg.mode, kind)
+    if cfg.heartbeat is not None and getattr(cfg.heartbeat, kind) is not None:
+        where[HEARTBEAT] = getattr(cfg.heartbeat, kind)
     return where
 
 
@@ -66,14 +71,14 @@ def build_adapter(cfg: LoopConfig, base_dir: Path = Path()) -> FieldbusAdapter:
     if cfg.plant.protocol == "modbus":
         from apc_gateway.fieldbus.modbus import ModbusAdapter, ModbusPoint, ModbusSettings
 
-        where = _modbus_locations(cfg)
+        where = _locations(cfg, "modbus")
         reads = [ModbusPoint(name, where[name]) for name in plan.reads]
         writes = [ModbusPoint(name, where[name]) for name in plan.writes]
         return ModbusAdapter(ModbusSettings.from_config(cfg.plant), reads, writes)
     if cfg.plant.protocol == "opcua":
         from apc_gateway.fieldbus.opcua import OpcUaAdapter, OpcUaPoint
 
-        nodes = _opcua_nodes(cfg)
+        nodes = _locations(cfg, "node")
         return OpcUaAdapter(
             cfg.plant,
             [OpcUaPoint(name, nodes[name]) for name in plan.reads],
@@ -81,25 +86,6 @@ def build_adapter(cfg: LoopConfig, base_dir: Path = Path()) -> FieldbusAdapter:
             base_dir=base_dir,
         )
     raise ValueError(f"{cfg.name}: unsupported protocol {cfg.plant.protocol!r}")
-
-
-def _opcua_nodes(cfg: LoopConfig) -> dict[str, str]:
-    where: dict[str, str] = {}
-    for o in cfg.outputs:
-        assert o.node is not None  # checked by the config validation
-        where[o.name] = o.node
-        if o.setpoint_node is not None:
-            where[setpoint_signal(o.name)] = o.setpoint_node
-    for i in cfg.inputs:
-        assert i.node is not None
-        where[i.name] = i.node
-        if i.applied_node is not None:
-            where[applied_signal(i.name)] = i.applied_node
-    if cfg.mode.node is not None:
-        where[MODE] = cfg.mode.node
-    if cfg.heartbeat is not None and cfg.heartbeat.node is not None:
-        where[HEARTBEAT] = cfg.heartbeat.node
-    return where
 
 
 def _sink_key(site: str, t: TelemetryConfig) -> tuple[object, ...]:
