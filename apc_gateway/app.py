@@ -88,12 +88,17 @@ def build_adapter(cfg: LoopConfig, base_dir: Path = Path()) -> FieldbusAdapter:
     raise ValueError(f"{cfg.name}: unsupported protocol {cfg.plant.protocol!r}")
 
 
-def _sink_key(site: str, t: TelemetryConfig) -> tuple[object, ...]:
-    return (site, t.mode, tuple(t.connect), tuple(t.listen), t.multicast_scouting)
+def _sink_key(site: str, t: TelemetryConfig, config_file: str | None) -> tuple[object, ...]:
+    return (site, t.mode, tuple(t.connect), tuple(t.listen), t.multicast_scouting, config_file)
 
 
-def build_sinks(configs: Sequence[LoopConfig]) -> dict[str, TelemetrySink]:
+def build_sinks(
+    configs: Sequence[LoopConfig], base_dirs: Sequence[Path] | None = None
+) -> dict[str, TelemetrySink]:
     """One Zenoh session per distinct (site, transport) setting; loop name -> sink.
+
+    ``base_dirs`` (one per config: the loop file's directory) resolves a relative
+    ``telemetry.config_file``.
 
     Raises
     ------
@@ -102,22 +107,32 @@ def build_sinks(configs: Sequence[LoopConfig]) -> dict[str, TelemetrySink]:
     """
     sinks: dict[tuple[object, ...], TelemetrySink] = {}
     by_loop: dict[str, TelemetrySink] = {}
+    dirs = list(base_dirs) if base_dirs is not None else [Path()] * len(configs)
     try:
-        for cfg in configs:
+        for cfg, base in zip(configs, dirs, strict=True):
             t = cfg.telemetry
             if not t.enabled:
+                if t.commands.enabled:
+                    _log.warning("%s: commands are enabled but telemetry is not", cfg.name)
                 by_loop[cfg.name] = NullSink()
                 continue
-            key = _sink_key(cfg.site, t)
+            config_file = None
+            if t.config_file is not None:
+                path = Path(t.config_file)
+                config_file = str(path if path.is_absolute() else base / path)
+            key = _sink_key(cfg.site, t, config_file)
             if key not in sinks:
                 from apc_gateway.telemetry.zenoh_sink import ZenohSettings, ZenohSink
 
+                # with a Zenoh config file its listeners stand unless the loop file sets some
+                keep_file_listen = config_file is not None and "listen" not in t.model_fields_set
                 settings = ZenohSettings(
                     mode=t.mode,
                     connect=tuple(t.connect),
-                    listen=tuple(t.listen),
+                    listen=None if keep_file_listen else tuple(t.listen),
                     multicast_scouting=t.multicast_scouting,
                     site=cfg.site,
+                    config_file=config_file,
                 )
                 sinks[key] = ZenohSink(settings, queue_size=t.queue_size)
             by_loop[cfg.name] = sinks[key]
@@ -182,7 +197,11 @@ async def run_service(
         Receives the :class:`ControlLoop` objects (tests, demo).
     """
     configs = [s.config for s in specs]
-    sinks = build_sinks(configs) if telemetry else {c.name: NullSink() for c in configs}
+    sinks = (
+        build_sinks(configs, [s.path.parent for s in specs])
+        if telemetry
+        else {c.name: NullSink() for c in configs}
+    )
     try:
         tasks = []
         for index, spec in enumerate(specs):

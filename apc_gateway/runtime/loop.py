@@ -27,6 +27,7 @@ from apc_gateway.fieldbus.base import FieldbusAdapter, FieldbusError, Quality, R
 from apc_gateway.telemetry.base import NullSink, TelemetrySink
 
 from .clock import Clock, MonotonicClock
+from .commands import CommandInbox, ModeCommand, SetpointCommand, SetpointOverrides
 from .controller_factory import build_controller
 from .modes import Mode, ModeMachine
 from .persistence import StateFileError, load_state, save_state
@@ -168,6 +169,11 @@ class ControlLoop:
         self._gap = True
         self._save_task: asyncio.Task[None] | None = None
         self._stop_requested = False
+        # operator commands over telemetry (runtime.commands); None: nothing subscribes
+        self.commands: CommandInbox | None = (
+            CommandInbox.for_loop(config, self.event) if config.telemetry.commands.enabled else None
+        )
+        self._sp_overrides = SetpointOverrides()
 
     # ------------------------------------------------------------------ events
     def event(self, kind: str, severity: str, message: str, data: Mapping[str, Any]) -> None:
@@ -202,7 +208,9 @@ class ControlLoop:
     # --------------------------------------------------------------- the loop
     async def run(self, stop: asyncio.Event) -> None:
         """Run cycles until ``stop`` is set, then shut down (outputs, state, connection)."""
-        self.sink.register_loop(self.name, self.snapshot)
+        self.sink.register_loop(
+            self.name, self.snapshot, self.commands.receive if self.commands else None
+        )
         schedule = PeriodicSchedule(
             self.wall_period, self.clock.now() + self.phase * self.wall_period
         )
@@ -235,6 +243,8 @@ class ControlLoop:
     async def cycle(self) -> None:
         """One cycle; public so tests can drive the loop without a scheduler."""
         t0 = self.clock.now()
+        if self.commands is not None:
+            self._apply_commands()  # accepted since the last cycle
         st = self.status
         st.cycles += 1
         reading: Reading | None = None
@@ -354,7 +364,8 @@ class ControlLoop:
             v = sample.value
             key = f"setpoint:{name}"
             if sample.quality is Quality.GOOD and math.isfinite(v) and lo <= v <= hi:
-                if v != self._setpoints[i]:
+                # a command's setpoint holds until the register changes (runtime.commands)
+                if self._sp_overrides.register_in_charge(name, v) and v != self._setpoints[i]:
                     self._setpoints[i] = v
                 self.faults.clear(key)
             else:
@@ -370,6 +381,40 @@ class ControlLoop:
                 if self.status.mode != Mode.MONITOR:
                     writes[sig] = float(self._setpoints[i])  # show the active setpoint
         self.status.ysp = dict(zip(self.plan.outputs, self._setpoints.tolist(), strict=True))
+
+    # --------------------------------------------- operator commands (runtime.commands)
+    def _apply_commands(self) -> None:
+        """Apply the commands accepted since the last cycle, oldest first."""
+        assert self.commands is not None
+        for accepted in self.commands.drain():
+            cmd = accepted.command
+            if isinstance(cmd, ModeCommand):  # the PLC mode register's path
+                changed, reason = self.modes.request(cmd.mode, inputs_good=self.status.inputs_good)
+                if changed:
+                    self._set_mode(cmd.mode, "operator request (command)")
+                    self._assert_mode = True  # show the new mode in the PLC's mode register
+                    self.commands.applied(accepted, f"mode is {cmd.mode.name}")
+                elif cmd.mode == self.status.mode:
+                    self.commands.applied(accepted, reason)
+                else:
+                    self.commands.not_applied(accepted, reason)
+            elif isinstance(cmd, SetpointCommand):
+                old = float(self._setpoints[cmd.index])
+                self._setpoints[cmd.index] = cmd.value
+                self._sp_overrides.hold(cmd.output)
+                self.status.ysp[cmd.output] = cmd.value
+                self.commands.applied(
+                    accepted,
+                    f"setpoint {cmd.output} {old:g} -> {cmd.value:g} "
+                    "(until its PLC register changes)",
+                )
+            elif self.controller is None:
+                self.commands.not_applied(
+                    accepted, "no controller yet (it starts from the initial covariance)"
+                )
+            else:
+                self.controller.request_covariance_reset()
+                self.commands.applied(accepted, "covariance reset requested")
 
     def _applied(self, reading: Reading) -> np.ndarray | None:
         """The inputs the plant really has: read-back, else the command registers."""

@@ -9,18 +9,33 @@ from __future__ import annotations
 from collections.abc import Callable, Mapping
 from typing import Any, Protocol, runtime_checkable
 
-__all__ = ["NullSink", "StateProvider", "TelemetrySink"]
+__all__ = ["CommandCallback", "NullSink", "StateProvider", "TelemetrySink"]
 
 StateProvider = Callable[[], Mapping[str, Any]]
 """Returns the current state and model of a loop (answer of the state query)."""
+
+CommandCallback = Callable[[str, bytes, str], None]
+"""``on_command(name, payload, source)``: an operator command arrived for a loop.
+
+`name` is the key below ``apc/<site>/<loop>/cmd/`` (``"mode"``, ``"setpoint"``, ... or
+anything else a client sent: validation is the receiver's job), `payload` the raw bytes
+and `source` who sent it if the transport says so (a Zenoh session id, self-declared by
+the sender and not authenticated), else ``""``. Called on the asyncio loop that was running
+when the loop was registered.
+"""
 
 
 @runtime_checkable
 class TelemetrySink(Protocol):
     """Where loops publish telemetry and events."""
 
-    def register_loop(self, loop: str, state: StateProvider) -> None:
-        """Announce a loop (liveliness) and serve its state on request."""
+    def register_loop(
+        self, loop: str, state: StateProvider, on_command: CommandCallback | None = None
+    ) -> None:
+        """Announce a loop (liveliness) and serve its state; with `on_command`, take commands.
+
+        Without `on_command` nothing may subscribe to the loop's command keys.
+        """
         ...
 
     def unregister_loop(self, loop: str) -> None:
@@ -50,8 +65,10 @@ class NullSink:
 
     dropped = 0
 
-    def register_loop(self, loop: str, state: StateProvider) -> None:
-        """Do nothing."""
+    def register_loop(
+        self, loop: str, state: StateProvider, on_command: CommandCallback | None = None
+    ) -> None:
+        """Do nothing (no commands arrive either)."""
 
     def unregister_loop(self, loop: str) -> None:
         """Do nothing."""

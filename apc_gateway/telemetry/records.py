@@ -16,6 +16,8 @@ Key expressions (for any transport that names topics by path)::
     apc/<site>/<loop>/events      events
     apc/<site>/<loop>/alive       liveliness token while the loop is registered
     apc/<site>/<loop>/state       query: the loop's current state and model (JSON)
+    apc/<site>/<loop>/cmd/<name>  operator commands to the loop (JSON; off by default,
+                                  see :mod:`apc_gateway.runtime.commands`)
 
 This module is transport neutral: it imports no messaging library, so consumers (the CLI,
 a dashboard, a test) can use it without one.
@@ -49,6 +51,7 @@ __all__ = [
     "TELEMETRY_JSON_SCHEMA",
     "TELEMETRY_SCHEMA",
     "alive_key",
+    "command_key",
     "encode",
     "event_record",
     "events_key",
@@ -158,6 +161,29 @@ def alive_key(site: str | None, loop: str | None) -> str:
 def state_key(site: str | None, loop: str | None) -> str:
     """``apc/<site>/<loop>/state`` (``None`` -> ``*``)."""
     return key_expr(site, loop, "state")
+
+
+def command_key(site: str | None, loop: str | None, name: str | None = None) -> str:
+    """Key expression of operator commands: ``apc/<site>/<loop>/cmd/<name>``.
+
+    Parameters
+    ----------
+    site, loop : str or None
+        Names, or ``None`` for ``*``.
+    name : str or None
+        One command (``mode``, ``setpoint``, ...), or ``None`` for ``**`` (every key
+        below ``cmd``, which is what a gateway subscribes to, so that it can reject and
+        report unknown commands).
+
+    Returns
+    -------
+    str
+        ``apc/<site>/<loop>/cmd/<name>`` or ``apc/<site>/<loop>/cmd/**``.
+    """
+    s = "*" if site is None else validate_name(site, "site")
+    lp = "*" if loop is None else validate_name(loop, "loop")
+    n = "**" if name is None else validate_name(name, "command")
+    return f"{KEY_PREFIX}/{s}/{lp}/cmd/{n}"
 
 
 # --------------------------------------------------------------------------------------

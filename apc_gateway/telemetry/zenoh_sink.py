@@ -9,6 +9,8 @@ What a sink puts on the network (``<site>`` from :class:`ZenohSettings`, ``<loop
     apc/<site>/<loop>/events     put    a JSON event             DROP, INTERACTIVE_HIGH, express
     apc/<site>/<loop>/alive      token  while the loop is registered
     apc/<site>/<loop>/state      query  JSON of the loop's state provider
+    apc/<site>/<loop>/cmd/**     sub    operator commands, only for a loop registered
+                                        with ``on_command`` (off by default)
 
 Threads and blocking
 --------------------
@@ -40,6 +42,26 @@ loop has stopped), so the state provider never races the control loop. A blockin
 out: query from another thread (``asyncio.to_thread``). Without a running asyncio loop at
 registration the provider is called on a zenoh thread and must be thread-safe.
 
+Commands
+--------
+A loop registered with ``on_command`` gets a subscriber on ``apc/<site>/<loop>/cmd/**``;
+without it nothing subscribes, so a command put reaches nobody. Each sample is handed
+to the asyncio loop that was running at registration (``call_soon_threadsafe``) as
+``on_command(name, payload, source)``: `name` is the rest of the key after ``cmd/``,
+`source` the sender's session id if it attached a ``SourceInfo`` (self-declared, not
+authenticated: who may put at all is the access-control configuration's business, see
+``docs/zenoh-security.md``), else ``""``. At most 64 commands per loop wait for the
+asyncio loop; more are dropped (and logged) so that a flood cannot grow its ready queue
+without bound. Without a running asyncio loop at registration the callback runs on a
+zenoh thread; once that asyncio loop has stopped, commands are dropped (nobody would
+apply them). Deletes on command keys are ignored.
+
+Security configuration
+----------------------
+:attr:`ZenohSettings.config_file` names a Zenoh JSON5 file (TLS, mTLS, access control,
+authentication) loaded before the settings' mode, endpoints and scouting are applied.
+Relative certificate and key paths in it are resolved against the file's directory.
+
 Lifetime
 --------
 Always :meth:`ZenohSink.close` (or use ``with``): zenoh serves callbacks from non-daemon
@@ -54,6 +76,7 @@ from __future__ import annotations
 
 import asyncio
 import atexit
+import dataclasses
 import json
 import logging
 import os
@@ -64,15 +87,17 @@ import weakref
 from collections import deque
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, Final, Literal
 
 import zenoh
 
-from .base import StateProvider
+from .base import CommandCallback, StateProvider
 from .records import (
     EVENT_SCHEMA,
     TELEMETRY_SCHEMA,
     alive_key,
+    command_key,
     encode,
     event_record,
     events_key,
@@ -104,6 +129,19 @@ _RUST_LOCATION_RE = re.compile(r"\s+at \S+\.rs:\d+\.?")
 _TELEMETRY_ENCODING = zenoh.Encoding.APPLICATION_JSON.with_schema(TELEMETRY_SCHEMA)
 _EVENT_ENCODING = zenoh.Encoding.APPLICATION_JSON.with_schema(EVENT_SCHEMA)
 _STATE_ENCODING = zenoh.Encoding.APPLICATION_JSON
+
+_MAX_PENDING_COMMANDS: Final = 64
+"""Commands per loop handed to the asyncio loop and not yet delivered; more are dropped."""
+
+_CONFIG_PATH_KEYS: Final = (
+    "transport/link/tls/root_ca_certificate",
+    "transport/link/tls/listen_private_key",
+    "transport/link/tls/listen_certificate",
+    "transport/link/tls/connect_private_key",
+    "transport/link/tls/connect_certificate",
+    "transport/auth/usrpwd/dictionary_file",
+)
+"""File paths of a Zenoh config file that are resolved against the file's directory."""
 
 _GIL_SLICE = 0.5e-3
 """Longest stretch (s) the publisher thread runs before it offers the GIL to others."""
@@ -137,11 +175,21 @@ class ZenohSettings:
         client fails to open if none answers.
     listen : tuple of str or None
         Endpoints to listen on. ``None`` means ``("tcp/127.0.0.1:7447",)`` for a peer and
-        ``()`` for a client. ``tcp/0.0.0.0:7447`` would listen on every interface.
+        ``()`` for a client (with a `config_file`: the file's). ``tcp/0.0.0.0:7447``
+        would listen on every interface; ``tls/...`` needs a `config_file` with
+        certificates.
     multicast_scouting : bool
-        Discover peers by UDP multicast (off by default: explicit endpoints only).
+        Discover peers by UDP multicast (off by default: explicit endpoints only). Always
+        applied, also over a `config_file`.
     site : str
         Name of this gateway in key expressions (``[A-Za-z0-9_-]+``).
+    config_file : str or None
+        A Zenoh configuration file (``.json5``, ``.json`` or ``.yaml``) loaded first:
+        TLS certificates, mTLS, ``access_control``, ``transport/auth``. `mode` and
+        `multicast_scouting` then always override it; `connect` overrides it when not
+        empty and `listen` when not ``None``. Relative certificate, key and dictionary
+        paths in the file are resolved against its directory. Read when the session
+        opens (errors then are :class:`TelemetryError`).
     """
 
     mode: Literal["peer", "client"] = "peer"
@@ -149,24 +197,35 @@ class ZenohSettings:
     listen: tuple[str, ...] | None = None
     multicast_scouting: bool = False
     site: str = "local"
+    config_file: str | None = None
 
     def __post_init__(self) -> None:
         if self.mode not in ("peer", "client"):
             raise ValueError(f"zenoh mode must be 'peer' or 'client', got {self.mode!r}")
+        if self.config_file is not None and (
+            not isinstance(self.config_file, str) or not self.config_file.strip()
+        ):
+            raise ValueError(f"config_file must be a non-empty path, got {self.config_file!r}")
+        from_file = self.config_file is not None
         connect = _endpoints(self.connect, "connect")
         if self.listen is None:
-            listen = (f"tcp/127.0.0.1:{DEFAULT_PORT}",) if self.mode == "peer" else ()
+            listen: tuple[str, ...] | None = (
+                None
+                if from_file
+                else ((f"tcp/127.0.0.1:{DEFAULT_PORT}",) if self.mode == "peer" else ())
+            )
         else:
             listen = _endpoints(self.listen, "listen")
         if self.mode == "client" and listen:
             raise ValueError("a zenoh client does not listen: leave 'listen' empty")
-        if self.mode == "client" and not connect and not self.multicast_scouting:
-            raise ValueError("a zenoh client needs at least one 'connect' endpoint")
-        if not connect and not listen and not self.multicast_scouting:
-            raise ValueError(
-                "a zenoh peer with no 'listen' or 'connect' endpoint and multicast scouting "
-                "off can reach nobody"
-            )
+        if not from_file:  # a config file may bring its own endpoints: zenoh checks then
+            if self.mode == "client" and not connect and not self.multicast_scouting:
+                raise ValueError("a zenoh client needs at least one 'connect' endpoint")
+            if not connect and not listen and not self.multicast_scouting:
+                raise ValueError(
+                    "a zenoh peer with no 'listen' or 'connect' endpoint and multicast "
+                    "scouting off can reach nobody"
+                )
         if not isinstance(self.multicast_scouting, bool):
             raise ValueError(f"multicast_scouting must be a bool, got {self.multicast_scouting!r}")
         validate_name(self.site, "site")
@@ -216,6 +275,8 @@ class ZenohSettings:
             parts.append("connect=" + ",".join(self.connect))
         if self.multicast_scouting:
             parts.append("multicast scouting on")
+        if self.config_file is not None:
+            parts.append(f"config={self.config_file}")
         return " ".join(parts)
 
 
@@ -243,13 +304,35 @@ def _clean(exc: BaseException) -> str:
     return _RUST_LOCATION_RE.sub("", str(exc)).strip()
 
 
+def _load_config_file(path: str) -> zenoh.Config:
+    """Load a Zenoh config file, resolving its relative paths against its directory."""
+    file = Path(path).expanduser()
+    if not file.is_file():
+        raise TelemetryError(f"zenoh config file {str(file)!r} not found")
+    try:
+        config = zenoh.Config.from_file(str(file))
+    except (zenoh.ZError, ValueError, OSError) as exc:
+        raise TelemetryError(f"invalid zenoh config file {str(file)!r}: {_clean(exc)}") from exc
+    base = file.resolve().parent
+    for key in _CONFIG_PATH_KEYS:
+        value = json.loads(config.get_json(key))
+        if isinstance(value, str) and value and not Path(value).expanduser().is_absolute():
+            config.insert_json5(key, json.dumps(str(base / value)))
+    return config
+
+
 def _open_session(settings: ZenohSettings) -> zenoh.Session:
     """Open a session for `settings`; any failure is a :class:`TelemetryError`."""
     try:
-        config = zenoh.Config()
+        if settings.config_file is not None:
+            config = _load_config_file(settings.config_file)
+        else:
+            config = zenoh.Config()
         config.insert_json5("mode", json.dumps(settings.mode))
-        config.insert_json5("connect/endpoints", json.dumps(list(settings.connect)))
-        config.insert_json5("listen/endpoints", json.dumps(list(settings.listen or ())))
+        if settings.connect or settings.config_file is None:
+            config.insert_json5("connect/endpoints", json.dumps(list(settings.connect)))
+        if settings.listen is not None:
+            config.insert_json5("listen/endpoints", json.dumps(list(settings.listen)))
         config.insert_json5("scouting/multicast/enabled", json.dumps(settings.multicast_scouting))
         session = zenoh.open(config)
     except zenoh.ZError as exc:
@@ -370,6 +453,14 @@ class _Registration:
     edge: _Edge
     queryable: Any = None
     token: Any = None
+    on_command: CommandCallback | None = None
+    subscriber: Any = None
+    command_prefix: str = ""
+    pending_commands: int = 0
+    commands_dropped: int = 0
+    commands_dropping: bool = False
+    command_lock: threading.Lock = dataclasses.field(default_factory=threading.Lock)
+    command_edge: _Edge | None = None
 
 
 _Item = tuple[str, int, float, Mapping[str, Any]]  # loop, seq, wall time, caller's record
@@ -476,8 +567,12 @@ class ZenohSink:
         logger.info("zenoh telemetry sink for site %r open (%s)", self._site, settings.describe())
 
     # ---------------------------------------------------------------- TelemetrySink API
-    def register_loop(self, loop: str, state: StateProvider) -> None:
-        """Declare the loop's liveliness token and its state queryable.
+    def register_loop(
+        self, loop: str, state: StateProvider, on_command: CommandCallback | None = None
+    ) -> None:
+        """Declare the loop's liveliness token, state queryable and command subscriber.
+
+        The command subscriber only with `on_command`.
 
         Parameters
         ----------
@@ -487,6 +582,10 @@ class ZenohSink:
             Returns the loop's current state and model as a mapping (JSON-encodable with
             :func:`~apc_gateway.telemetry.records.encode`). Called on the asyncio loop
             running now, if any, else on a zenoh thread.
+        on_command : callable, optional
+            ``on_command(name, payload, source)`` for every put on
+            ``apc/<site>/<loop>/cmd/**`` (see the module notes), on the same asyncio
+            loop. ``None`` (the default): nothing subscribes to commands.
 
         Raises
         ------
@@ -498,11 +597,17 @@ class ZenohSink:
         validate_name(loop, "loop")
         if not callable(state):
             raise TypeError(f"state must be callable, got {state!r}")
+        if on_command is not None and not callable(on_command):
+            raise TypeError(f"on_command must be callable or None, got {on_command!r}")
         try:
             asyncio_loop: asyncio.AbstractEventLoop | None = asyncio.get_running_loop()
         except RuntimeError:
             asyncio_loop = None
         reg = _Registration(loop, state, asyncio_loop, _Edge(f"state of loop {loop!r} failing"))
+        if on_command is not None:
+            reg.on_command = on_command
+            reg.command_prefix = command_key(self._site, loop, None)[: -len("**")]
+            reg.command_edge = _Edge(f"command handler of loop {loop!r} failing")
         with self._registry_lock:
             if self._closed or self._session is None:
                 raise TelemetryError("the zenoh telemetry sink is closed")
@@ -516,6 +621,11 @@ class ZenohSink:
                     lambda query: self._on_query(reg, query),
                     complete=True,
                 )
+                if on_command is not None:
+                    reg.subscriber = session.declare_subscriber(
+                        command_key(self._site, loop, None),
+                        lambda sample: self._on_command(reg, sample),
+                    )
                 reg.token = session.liveliness().declare_token(alive_key(self._site, loop))
             except zenoh.ZError as exc:
                 self._undeclare(reg)
@@ -525,9 +635,18 @@ class ZenohSink:
             self._loops[loop] = reg
         self._stream(loop)
         logger.debug("loop %r registered on zenoh (site %r)", loop, self._site)
+        if on_command is not None:
+            logger.info(
+                "loop %r accepts operator commands on %s",
+                loop,
+                command_key(self._site, loop, None),
+            )
 
     def unregister_loop(self, loop: str) -> None:
-        """Withdraw the loop's liveliness token and state queryable (no-op if unknown)."""
+        """Withdraw the loop's liveliness token, state queryable and command subscriber.
+
+        A no-op if the loop is not registered.
+        """
         with self._registry_lock:
             reg = self._loops.pop(loop, None)
         if reg is not None:
@@ -702,7 +821,9 @@ class ZenohSink:
         return seqs
 
     def _undeclare(self, reg: _Registration) -> None:
-        for what in ("token", "queryable"):  # token first: "alive" implies "answers"
+        reg.on_command = None  # commands already handed to asyncio are not delivered
+        # token first: "alive" implies "answers"
+        for what in ("token", "subscriber", "queryable"):
             obj = getattr(reg, what)
             setattr(reg, what, None)
             if obj is not None:
@@ -720,6 +841,73 @@ class ZenohSink:
             except RuntimeError:  # that asyncio loop just closed: nothing races us any more
                 pass
         self._answer(reg, query)
+
+    def _on_command(self, reg: _Registration, sample: zenoh.Sample) -> None:
+        """Zenoh thread: hand one command to the loop's asyncio loop (bounded)."""
+        try:
+            key = str(sample.key_expr)
+            if sample.kind != zenoh.SampleKind.PUT:
+                logger.debug("ignoring a %s on %s", sample.kind, key)
+                return
+            # a put on a wildcard key (apc/*/*/cmd/mode) arrives under that key: pass it
+            # whole, so it is rejected as an unknown command instead of hitting every loop
+            prefix = reg.command_prefix
+            name = key[len(prefix) :] if key.startswith(prefix) else key
+            payload = sample.payload.to_bytes()
+            info = sample.source_info
+            source = str(info.source_id.zid) if info is not None else ""
+        except Exception:  # a malformed sample must never kill a zenoh thread
+            logger.exception("cannot read a command sample of loop %r", reg.loop)
+            return
+        target = reg.asyncio_loop
+        if target is None:  # registered without a running asyncio loop: deliver here
+            self._deliver_command(reg, name, payload, source, counted=False)
+            return
+        with reg.command_lock:
+            full = reg.pending_commands >= _MAX_PENDING_COMMANDS
+            if full:
+                reg.commands_dropped += 1
+            else:
+                reg.pending_commands += 1
+            edge, reg.commands_dropping = reg.commands_dropping != full, full
+            dropped = reg.commands_dropped
+        if full:  # logged on the edges: when dropping starts, and when it stops
+            if edge:
+                logger.warning(
+                    "loop %r: %d commands wait for the asyncio loop, dropping more "
+                    "(%d dropped so far)",
+                    reg.loop,
+                    _MAX_PENDING_COMMANDS,
+                    dropped,
+                )
+            return
+        if edge:
+            logger.info("loop %r: taking commands again (%d dropped so far)", reg.loop, dropped)
+        try:
+            if not target.is_running():
+                raise RuntimeError("not running")
+            target.call_soon_threadsafe(self._deliver_command, reg, name, payload, source)
+        except RuntimeError:  # the asyncio loop stopped or closed: nobody applies commands
+            with reg.command_lock:
+                reg.pending_commands -= 1
+            logger.debug("loop %r: command %r dropped, its asyncio loop is gone", reg.loop, name)
+
+    def _deliver_command(
+        self, reg: _Registration, name: str, payload: bytes, source: str, *, counted: bool = True
+    ) -> None:
+        """On the loop's asyncio loop (or a zenoh thread): call its command callback."""
+        if counted:
+            with reg.command_lock:
+                reg.pending_commands -= 1
+        callback, edge = reg.on_command, reg.command_edge
+        if callback is None or edge is None:
+            return  # unregistered meanwhile
+        try:
+            callback(name, payload, source)
+        except Exception as exc:
+            edge.fault(f"{type(exc).__name__}: {exc}")
+            return
+        edge.ok()
 
     def _answer(self, reg: _Registration, query: zenoh.Query) -> None:
         try:
