@@ -1,6 +1,7 @@
 """Command line of apc-gateway.
 
 ``apc-gateway run FILE...``       run control loops (one loop file each) until SIGTERM
+``apc-gateway health --file F``   exit 0 if a running gateway's health file is fresh
 ``apc-gateway check FILE...``     validate loop files without connecting
 ``apc-gateway schema``            JSON Schema of the loop file format
 ``apc-gateway demo``              the quadruple tank, emulated, under MIMO-APC control
@@ -73,6 +74,28 @@ def _build_parser() -> argparse.ArgumentParser:
     )
     run.add_argument("--state-dir", type=Path, help="directory for persisted controller states")
     run.add_argument("--no-telemetry", action="store_true", help="publish nothing")
+    run.add_argument(
+        "--health-file",
+        type=Path,
+        metavar="PATH",
+        help="touch PATH while every loop completes on-time cycles with its PLC "
+        "(checked by 'apc-gateway health'; systemd's NOTIFY_SOCKET is used when set)",
+    )
+
+    health = sub.add_parser(
+        "health",
+        help="exit 0 if the health file of a running gateway is fresh (container HEALTHCHECK)",
+    )
+    health.add_argument(
+        "--file", type=Path, required=True, metavar="PATH", help="the --health-file of 'run'"
+    )
+    health.add_argument(
+        "--max-age",
+        type=_positive_float,
+        default=10.0,
+        metavar="S",
+        help="largest accepted age of the file in seconds (default 10)",
+    )
 
     check = sub.add_parser("check", help="validate loop files without connecting")
     check.add_argument("files", nargs="+", metavar="FILE")
@@ -200,6 +223,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
     from apc_gateway.app import LoopSpec, install_stop_handlers, run_service
     from apc_gateway.config import ConfigError, load_loop_configs
+    from apc_gateway.service_health import ServiceHealth
 
     try:
         configs = load_loop_configs(args.files)
@@ -210,10 +234,28 @@ def _cmd_run(args: argparse.Namespace) -> int:
     if args.state_dir is not None and not args.state_dir.is_dir():
         print(f"apc-gateway: --state-dir {args.state_dir}: not a directory", file=sys.stderr)
         return 2
+    if args.health_file is not None and not args.health_file.parent.is_dir():
+        print(
+            f"apc-gateway: --health-file {args.health_file}: "
+            f"{args.health_file.parent} is not a directory",
+            file=sys.stderr,
+        )
+        return 2
     specs = [LoopSpec(c, Path(p)) for c, p in zip(configs, args.files, strict=True)]
+    health = ServiceHealth.from_environment(
+        {c.name: c.period_s / args.speed for c in configs}, health_file=args.health_file
+    )
+
+    class _StopEvent(asyncio.Event):
+        """Sends STOPPING=1 before the loops see the stop (set from the signal handler)."""
+
+        def set(self) -> None:
+            if not self.is_set():
+                health.stopping()
+            super().set()
 
     async def main_async() -> None:
-        stop = asyncio.Event()
+        stop = _StopEvent()
         install_stop_handlers(stop)
         await run_service(
             specs,
@@ -221,14 +263,27 @@ def _cmd_run(args: argparse.Namespace) -> int:
             speed=args.speed,
             state_dir=args.state_dir,
             telemetry=not args.no_telemetry,
+            on_cycle=health.on_cycle if health.active else None,
         )
 
+    health.start()
     try:
         asyncio.run(main_async())
     except RuntimeError as exc:  # e.g. TelemetryError: the zenoh listener cannot open
         print(f"apc-gateway: {exc}", file=sys.stderr)
         return 1
+    finally:
+        health.stopping()
+        health.close()
     return 0
+
+
+def _cmd_health(args: argparse.Namespace) -> int:
+    from apc_gateway.service_health import check_health_file
+
+    report = check_health_file(args.file, args.max_age)
+    print(report.message, file=sys.stdout if report.ok else sys.stderr)
+    return 0 if report.ok else 1
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
@@ -345,6 +400,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     commands = {
         "run": _cmd_run,
+        "health": _cmd_health,
         "check": _cmd_check,
         "schema": _cmd_schema,
         "demo": _cmd_demo,

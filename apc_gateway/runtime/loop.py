@@ -288,6 +288,8 @@ class ControlLoop:
                 self._on_comm_loss()
         if good:
             st.good_cycles += 1
+            if not self.faults.active:
+                st.last_error = ""  # healthy again: the status line stops showing old news
         self._publish(t0, reading)
         self._maybe_persist()
 
