@@ -102,6 +102,16 @@ def _build_parser() -> argparse.ArgumentParser:
 
     sub.add_parser("schema", help="print the JSON Schema of the loop file format")
 
+    certs = sub.add_parser("certs", help="create an OPC UA client certificate and key")
+    certs.add_argument("--cert", type=Path, required=True, help="certificate file (.der or .pem)")
+    certs.add_argument("--key", type=Path, required=True, help="private key file (PEM, 0600)")
+    certs.add_argument("--uri", required=True, help="application URI (the loop file's)")
+    certs.add_argument(
+        "--host", default=None, help="host name in the certificate (default: this host)"
+    )
+    certs.add_argument("--days", type=_positive_int, default=365, help="validity in days")
+    certs.add_argument("--force", action="store_true", help="overwrite existing files")
+
     demo = sub.add_parser("demo", help="quadruple tank (emulated) under MIMO-APC control")
     demo.add_argument("--speed", type=_positive_float, default=25.0, help="emulator speed")
     demo.add_argument("--out", type=Path, default=Path("out"), help="where the plot goes")
@@ -204,11 +214,59 @@ def _cmd_check(args: argparse.Namespace) -> int:
             for line in exc.errors:
                 print(line, file=sys.stderr)
             continue
+        from apc_gateway.app import build_adapter
+
+        try:
+            build_adapter(cfg, Path(path).parent)  # request plan and node ids; no connection
+        except ValueError as exc:
+            bad = True
+            print(f"{path}: plant: {exc}", file=sys.stderr)
+            continue
         print(
             f"{path}: ok (loop {cfg.name!r}, {len(cfg.outputs)} outputs, {len(cfg.inputs)} "
             f"inputs, {cfg.plant.protocol}, period {cfg.period_s:g} s)"
         )
     return 2 if bad else 0
+
+
+def _cmd_certs(args: argparse.Namespace) -> int:
+    import socket
+
+    from apc_gateway.certs import create_client_certificate
+
+    try:
+        create_client_certificate(
+            args.cert,
+            args.key,
+            application_uri=args.uri,
+            hostname=args.host or socket.gethostname(),
+            days=args.days,
+            overwrite=args.force,
+        )
+    except (OSError, ValueError) as exc:
+        print(f"apc-gateway certs: {exc}", file=sys.stderr)
+        return 2
+    print(f"wrote {args.cert} and {args.key} (0600) for {args.uri}")
+    return 0
+
+
+def _preflight(specs: Sequence[object]) -> list[str]:
+    """Problems that must stop a start: unusable secrets and certificates, bad node ids."""
+    from apc_gateway.app import build_adapter
+    from apc_gateway.certs import check_certificates
+    from apc_gateway.secrets import check_secrets
+
+    problems: list[str] = []
+    for spec in specs:
+        cfg, path = spec.config, spec.path  # type: ignore[attr-defined]
+        base = path.parent
+        problems += [f"{path}: {p}" for p in check_secrets(cfg, base)]
+        problems += [f"{path}: {p}" for p in check_certificates(cfg, base)]
+        try:
+            build_adapter(cfg, base)  # builds the request plan; connects nothing
+        except ValueError as exc:
+            problems.append(f"{path}: plant: {exc}")
+    return problems
 
 
 def _cmd_schema(args: argparse.Namespace) -> int:
@@ -242,6 +300,11 @@ def _cmd_run(args: argparse.Namespace) -> int:
         )
         return 2
     specs = [LoopSpec(c, Path(p)) for c, p in zip(configs, args.files, strict=True)]
+    problems = _preflight(specs)
+    if problems:
+        for line in problems:
+            print(line, file=sys.stderr)
+        return 2
     health = ServiceHealth.from_environment(
         {c.name: c.period_s / args.speed for c in configs}, health_file=args.health_file
     )
@@ -398,11 +461,17 @@ def main(argv: Sequence[str] | None = None) -> int:
         stream=sys.stderr,
         format="%(asctime)s %(levelname)s %(name)s: %(message)s",
     )
+    if args.log_level != "DEBUG":
+        # the libraries log every refused request and reconnection attempt themselves;
+        # our adapters log those once, on the edge
+        for noisy in ("asyncua", "pymodbus"):
+            logging.getLogger(noisy).setLevel(logging.ERROR)
     commands = {
         "run": _cmd_run,
         "health": _cmd_health,
         "check": _cmd_check,
         "schema": _cmd_schema,
+        "certs": _cmd_certs,
         "demo": _cmd_demo,
         "tail": _cmd_tail,
         "simulate": _cmd_simulate,

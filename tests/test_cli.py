@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -71,3 +72,28 @@ def test_console_script_entry_point_runs():
     )
     assert proc.returncode == 0, proc.stderr
     assert "drone" in json.loads(proc.stdout)
+
+
+def test_run_refuses_a_secret_file_readable_by_others(tmp_path, capsys, monkeypatch):
+    import shutil
+
+    from apc_gateway.certs import create_client_certificate
+
+    root = Path(__file__).resolve().parents[1]
+    cfg = tmp_path / "tank.toml"
+    shutil.copy(root / "configs" / "quadtank-opcua-secure.toml", cfg)
+    pki = tmp_path / "pki"
+    pki.mkdir()
+    create_client_certificate(
+        pki / "client-cert.der", pki / "client-key.pem", application_uri="urn:apc-gateway:client"
+    )
+    create_client_certificate(
+        pki / "server-cert.der", pki / "server-key.pem", application_uri="urn:server"
+    )
+    (pki / "client-key.pem").chmod(0o644)
+    monkeypatch.setenv("APC_OPCUA_PASSWORD", "secret")
+    assert main(["run", str(cfg)]) == 2
+    err = capsys.readouterr().err
+    key = pki / "client-key.pem"
+    assert f"{key}: readable by group or others (mode 0644); run: chmod 600 {key}" in err
+    assert "Traceback" not in err
