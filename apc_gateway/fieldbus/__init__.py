@@ -6,6 +6,7 @@ from .base import (
     FieldbusAdapter,
     FieldbusError,
     FieldbusTimeout,
+    InvalidCommandError,
     NotConnectedError,
     Quality,
     Reading,
@@ -17,6 +18,7 @@ __all__ = [
     "FieldbusAdapter",
     "FieldbusError",
     "FieldbusTimeout",
+    "InvalidCommandError",
     "NotConnectedError",
     "Quality",
     "Reading",
@@ -28,7 +30,6 @@ __all__ = [
 # pull in pymodbus (about 90 ms of imports) for code that never talks Modbus.
 _MODBUS_EXPORTS = frozenset(
     {
-        "InvalidCommandError",
         "ModbusAdapter",
         "ModbusPoint",
         "ModbusSettings",
@@ -40,7 +41,6 @@ _MODBUS_EXPORTS = frozenset(
 __all__ += sorted(_MODBUS_EXPORTS)
 
 if TYPE_CHECKING:
-    from .modbus import InvalidCommandError as InvalidCommandError
     from .modbus import ModbusAdapter as ModbusAdapter
     from .modbus import ModbusPoint as ModbusPoint
     from .modbus import ModbusSettings as ModbusSettings

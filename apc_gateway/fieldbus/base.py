@@ -10,6 +10,7 @@ not with a usable value).
 from __future__ import annotations
 
 import enum
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Protocol, runtime_checkable
@@ -18,11 +19,13 @@ __all__ = [
     "FieldbusAdapter",
     "FieldbusError",
     "FieldbusTimeout",
+    "InvalidCommandError",
     "NotConnectedError",
     "Quality",
     "Reading",
     "SignalValue",
     "WriteRefusedError",
+    "round_half_away",
 ]
 
 
@@ -84,6 +87,28 @@ class NotConnectedError(FieldbusError):
 
 class WriteRefusedError(FieldbusError):
     """The device answered a write with a refusal (e.g. a Modbus exception response)."""
+
+
+class InvalidCommandError(ValueError):
+    """A command that cannot be written (unknown signal, not finite, out of range).
+
+    Raised by an adapter's ``write`` before anything is sent.
+
+    Attributes
+    ----------
+    signal : str
+        Name of the offending signal.
+    """
+
+    def __init__(self, signal: str, message: str) -> None:
+        super().__init__(f"{signal}: {message}")
+        self.signal = signal
+
+
+def round_half_away(x: float) -> int:
+    """Round to the nearest integer, halves away from zero (how PLC integers are written)."""
+    n = math.floor(abs(x) + 0.5)
+    return -n if x < 0 else n
 
 
 @runtime_checkable

@@ -65,11 +65,13 @@ from apc_gateway.config.models import ModbusPlant, Register
 from .base import (
     FieldbusError,
     FieldbusTimeout,
+    InvalidCommandError,
     NotConnectedError,
     Quality,
     Reading,
     SignalValue,
     WriteRefusedError,
+    round_half_away,
 )
 
 __all__ = [
@@ -147,22 +149,6 @@ def exception_name(code: int) -> str:
     str
     """
     return f"exception {code} ({_EXCEPTION_NAMES.get(code, 'UNKNOWN')})"
-
-
-class InvalidCommandError(ValueError):
-    """A command that cannot be written (unknown signal, not finite, out of range).
-
-    Raised by :meth:`ModbusAdapter.write` before anything is sent.
-
-    Attributes
-    ----------
-    signal : str
-        Name of the offending signal.
-    """
-
-    def __init__(self, signal: str, message: str) -> None:
-        super().__init__(f"{signal}: {message}")
-        self.signal = signal
 
 
 class ModbusWriteRefusedError(WriteRefusedError):
@@ -434,11 +420,6 @@ def _sub_block(table: Table, members: list[_Member]) -> _Block:
         tuple(_Member(m.point, m.point.register.address - start, m.width) for m in members),
         False,
     )
-
-
-def _round_half_away(x: float) -> int:
-    n = math.floor(abs(x) + 0.5)
-    return -n if x < 0 else n
 
 
 class ModbusAdapter:
@@ -920,7 +901,7 @@ class ModbusAdapter:
         lo, hi = _INT_RANGES[r.type]
         if not math.isfinite(raw):
             raise InvalidCommandError(name, f"{v!r} does not fit {r.type}")
-        n = _round_half_away(raw)
+        n = round_half_away(raw)
         if not lo <= n <= hi:
             raise InvalidCommandError(name, f"{v!r} (raw {n}) does not fit {r.type} [{lo}, {hi}]")
         regs = AsyncModbusTcpClient.convert_to_registers(n, _DATATYPES[r.type], word_order=wo)

@@ -94,11 +94,13 @@ from apc_gateway.secrets import SecretError, read_secret, read_secret_bytes
 from .base import (
     FieldbusError,
     FieldbusTimeout,
+    InvalidCommandError,
     NotConnectedError,
     Quality,
     Reading,
     SignalValue,
     WriteRefusedError,
+    round_half_away,
 )
 
 __all__ = [
@@ -239,20 +241,8 @@ class OpcUaNodeError(FieldbusError):
     """A node of the loop file does not exist on the server or has an unusable type."""
 
 
-class OpcUaCommandError(ValueError):
-    """A command that cannot be written (unknown signal, not finite, out of range).
-
-    Raised by :meth:`OpcUaAdapter.write` before anything is sent.
-
-    Attributes
-    ----------
-    signal : str
-        Name of the offending signal.
-    """
-
-    def __init__(self, signal: str, message: str) -> None:
-        super().__init__(f"{signal}: {message}")
-        self.signal = signal
+class OpcUaCommandError(InvalidCommandError):
+    """A command that cannot be written over OPC UA (raised before anything is sent)."""
 
 
 class OpcUaWriteRefusedError(WriteRefusedError):
@@ -371,11 +361,6 @@ def _check_names(points: Sequence[OpcUaPoint], what: str) -> None:
         if p.name in seen:
             raise ValueError(f"{what}: signal {p.name!r} appears twice")
         seen.add(p.name)
-
-
-def _round_half_away(x: float) -> int:
-    n = math.floor(abs(x) + 0.5)
-    return -n if x < 0 else n
 
 
 def _first_cert(der: bytes) -> bytes:
@@ -1332,7 +1317,7 @@ def _encode(name: str, v: float, vtype: ua.VariantType) -> ua.Variant:
             raise OpcUaCommandError(name, f"{v!r} is neither 0 nor 1 for a Boolean")
         return ua.Variant(v == 1.0, vtype)
     lo, hi = _INT_RANGES[vtype]
-    n = _round_half_away(v)
+    n = round_half_away(v)
     if not lo <= n <= hi:
         raise OpcUaCommandError(name, f"{v!r} (as {n}) does not fit {vtype.name} [{lo}, {hi}]")
     return ua.Variant(n, vtype)
