@@ -131,11 +131,23 @@ def _build_parser() -> argparse.ArgumentParser:
 
     sim = sub.add_parser(
         "simulate",
-        help="offline closed loop: MIMO-APC against the drone and a coupled ARX plant",
+        help="offline closed loop: a loop file against an in-process plant model",
     )
     sim.add_argument(
-        "--plant", choices=("drone", "arx", "all"), default="all", help="which plant (default all)"
+        "config",
+        nargs="?",
+        type=Path,
+        help="loop file to try (with --scenario); without it the built-in demo runs",
     )
+    sim.add_argument(
+        "--plant",
+        choices=("quadtank", "drone", "arx", "all"),
+        default=None,
+        help="plant model (with a loop file: quadtank or drone, default the scenario's; "
+        "without: drone, arx or all)",
+    )
+    sim.add_argument("--scenario", help="scenario name (scenarios/NAME.toml) or file")
+    sim.add_argument("--report", type=Path, help="write a Markdown report and a PNG plot here")
     sim.add_argument("--json", action="store_true", help="print one JSON object")
 
     bench = sub.add_parser("bench", help="benchmarks (figures, not tests)")
@@ -157,8 +169,83 @@ def _build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _cmd_simulate_config(args: argparse.Namespace) -> int:
+    import asyncio
+
+    from apc_gateway.config import ConfigError, load_loop_config
+    from apc_gateway.offline import summarize
+    from apc_gateway.offline.loop_sim import simulate_loop
+    from apc_gateway.offline.report import write_report
+    from apc_gateway.offline.scenario import load_scenario
+
+    if args.scenario is None:
+        print("apc-gateway simulate: a loop file needs --scenario NAME", file=sys.stderr)
+        return 2
+    try:
+        cfg = load_loop_config(args.config)
+        scenario = load_scenario(args.scenario)
+    except ConfigError as exc:
+        for line in exc.errors:
+            print(line, file=sys.stderr)
+        return 2
+    plant = args.plant or scenario.plant
+    if plant != scenario.plant:
+        print(
+            f"apc-gateway simulate: --plant {plant} does not match scenario "
+            f"{scenario.name!r}, which is for the {scenario.plant}",
+            file=sys.stderr,
+        )
+        return 2
+    try:
+        result, loop = asyncio.run(simulate_loop(cfg, scenario))
+    except ValueError as exc:  # e.g. the loop file's signals do not fit the plant
+        print(f"apc-gateway simulate: {exc}", file=sys.stderr)
+        return 2
+    rows = summarize(result)
+    report = {
+        "config": str(args.config),
+        "scenario": scenario.name,
+        "plant": scenario.plant,
+        "duration_s": scenario.duration_s,
+        "sample_time_s": result.sample_time,
+        "final_mode": loop.status.mode.name,
+        "covariance_resets": result.resets,
+        "outputs": [row.__dict__ for row in rows],
+    }
+    if args.report is not None:
+        report["report"] = str(write_report(args.report, report, result))
+    if args.json:
+        print(json.dumps(report))
+        return 0
+    print(
+        f"{args.config} on {scenario.plant}, scenario {scenario.name!r}: "
+        f"{len(result.t)} cycles of {result.sample_time:g} s, final mode "
+        f"{loop.status.mode.name}, covariance resets {result.resets}"
+    )
+    head = ("output", "ISE", "IAE", "ITAE", "overshoot %", "final |e|")
+    print("  {:8s} {:>10s} {:>10s} {:>11s} {:>12s} {:>10s}".format(*head))
+    for row in rows:
+        print(
+            f"  {row.name:8s} {row.ise:10.4f} {row.iae:10.4f} {row.itae:11.3f} "
+            f"{row.overshoot_pct:12.3f} {row.final_error:10.2e}"
+        )
+    if args.report is not None:
+        print(f"report written to {report['report']}")
+    return 0
+
+
 def _cmd_simulate(args: argparse.Namespace) -> int:
     from apc_gateway.offline import arx_scenario, drone_scenario, run_closed_loop, summarize
+
+    if args.config is not None:
+        return _cmd_simulate_config(args)
+    if args.plant == "quadtank" or args.scenario or args.report:
+        print(
+            "apc-gateway simulate: --scenario, --report and --plant quadtank need a loop file",
+            file=sys.stderr,
+        )
+        return 2
+    args.plant = args.plant or "all"
 
     scenarios = {
         "drone": (

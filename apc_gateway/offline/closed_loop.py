@@ -89,7 +89,8 @@ class OutputIndices:
     """Performance of one output over a whole run.
 
     ISE/IAE/ITAE are ``T sum`` over the run (t from 0), overshoot is the largest of the
-    setpoint steps (in % of each step), final_error is ``|y - ysp|`` at the last sample.
+    setpoint steps (in % of each step, from the previous setpoint), final_error is
+    ``|y - ysp|`` at the last sample.
     """
 
     name: str
@@ -109,13 +110,21 @@ def summarize(result: ClosedLoopResult) -> list[OutputIndices]:
     out = []
     for i, name in enumerate(result.output_names):
         sp = result.ysp[:, i]
+        y = result.y[:, i]
         changes = np.flatnonzero(np.diff(sp)) + 1
         bounds = [0, *changes.tolist(), sp.size]
         worst = 0.0
         for a, b in itertools.pairwise(bounds):
-            start = result.y[a, i]
+            # a setpoint step starts from the previous setpoint; the first window from the
+            # measured output, if it is clearly away from the setpoint (not just noise)
+            if a > 0:
+                start = sp[a - 1]
+            elif abs(sp[0] - y[0]) > 0.01 * max(abs(sp[0]), 1.0):
+                start = y[0]
+            else:
+                continue
             if abs(sp[a] - start) > 1e-9:
-                worst = max(worst, overshoot(result.y[a:b, i], start, sp[a]))
+                worst = max(worst, overshoot(y[a:b], start, sp[a]))
         out.append(
             OutputIndices(
                 name=name,
