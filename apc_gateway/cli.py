@@ -156,6 +156,14 @@ def _build_parser() -> argparse.ArgumentParser:
     ctrl.add_argument("--samples", type=_positive_int, default=5000, help="timed steps per case")
     ctrl.add_argument("--no-mpc", action="store_true", help="skip the OSQP reference MPC")
     ctrl.add_argument("--json", action="store_true", help="print one JSON object")
+    quality = bsub.add_parser("quality", help="control quality against the baselines")
+    quality.add_argument("--json", action="store_true", help="print one JSON object")
+    quality.add_argument(
+        "--write-results",
+        type=Path,
+        metavar="FILE",
+        help="also write the Markdown tables (docs/results.md)",
+    )
     gw = bsub.add_parser("gateway", help="N tank loops against emulators at 100 ms")
     gw.add_argument(
         "--loops",
@@ -496,6 +504,20 @@ def _cmd_bench_controller(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_bench_quality(args: argparse.Namespace) -> int:
+    from apc_gateway.offline.quality import render_results_md, run_quality
+
+    result = run_quality()
+    markdown = render_results_md(result)
+    if args.write_results is not None:
+        args.write_results.write_text(markdown, encoding="utf-8")
+    if args.json:
+        print(json.dumps(result))
+    else:
+        print(markdown)
+    return 0
+
+
 def _cmd_bench_gateway(args: argparse.Namespace) -> int:
     from apc_gateway.bench.gateway import run_gateway_bench
 
@@ -569,6 +591,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         return _cmd_bench_controller(args)
     if args.command == "bench" and args.bench == "gateway":
         return _cmd_bench_gateway(args)
+    if args.command == "bench" and args.bench == "quality":
+        return _cmd_bench_quality(args)
     print(f"apc-gateway: unknown command {args.command!r}", file=sys.stderr)
     return 2
 

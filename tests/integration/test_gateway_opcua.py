@@ -38,7 +38,7 @@ from plant_emulators.servers.plants import make_plant
 
 pytestmark = pytest.mark.asyncio(loop_scope="module")
 
-TANK_SPEED = 40.0
+TANK_SPEED = 20.0  # OPC UA server, plant and gateway share one event loop here
 DRONE_SPEED = 10.0
 PASSWORD = "tank-Op3rator"
 ADAPTER_LOG = "apc_gateway.fieldbus.opcua"
@@ -53,7 +53,10 @@ async def opcua_emulator(
     noise: float = 0.002,
     security: ServerSecurity | None = None,
 ) -> AsyncIterator[PlantEmulator]:
-    runner = PlantRunner(make_plant(plant), speed=speed, noise_std=noise, seed=1)
+    # a generous PLC watchdog: a loaded CI machine must not turn a slow cycle into pumps off
+    runner = PlantRunner(
+        make_plant(plant), speed=speed, noise_std=noise, seed=1, heartbeat_timeout=10.0
+    )
     endpoint = f"opc.tcp://127.0.0.1:{port}/apc/{plant}"
     async with PlantEmulator(runner, opcua=endpoint, opcua_security=security) as emu:
         yield emu

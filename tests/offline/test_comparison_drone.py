@@ -1,0 +1,143 @@
+"""Tests of the drone control-quality comparison and the quality report.
+
+The whole 48 s flight is cheap (about 2 s with the documented PD gains), so the bounds
+below are checked on the same run the report is made of; the PD is not retuned here
+(``tune=False``, the tuning itself is tested in ``tests/baselines/test_tuning.py``).
+
+Measured values at the time of writing (x / y): MIMO-APC ITAE 59.0 / 78.9, PD 52.2 /
+71.0, MPC oracle 50.5 / 69.8; MIMO-APC ISE 3.06 / 4.65, MPC oracle 2.90 / 4.46. The
+paper's claim (MIMO-APC ITAE at least 39 % below PD) is NOT met on this flight: MIMO-APC
+is 11-13 % worse than the tuned PD; the bounds assert what is true, with margin.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from apc_gateway.control import MimoApc
+from apc_gateway.offline import comparison_drone as cd
+from apc_gateway.offline import drone_scenario, quality, run_closed_loop
+from apc_gateway.offline.closed_loop import summarize
+from plant_emulators.models import paper_drone_arx
+
+
+@pytest.fixture(scope="module")
+def rows() -> dict[tuple[str, str], cd.Row]:
+    return {(r.controller, r.output): r for r in cd.run_drone_comparison(tune=False)}
+
+
+@pytest.fixture(scope="module")
+def runs():
+    sp = cd.drone_setpoints()
+    r_best = cd.tune_mpc_r()[0]
+    return {
+        c: cd.simulate(c, sp, pd_gains=cd.DOCUMENTED_PD_GAINS, mpc_r=r_best) for c in cd.CONTROLLERS
+    }
+
+
+def test_every_controller_and_output_is_scored_and_finite(rows) -> None:
+    assert set(rows) == {(c, o) for c in cd.CONTROLLERS for o in ("x", "y", "z", "yaw")}
+    for row in rows.values():
+        assert row.scenario == "drone-waypoints"
+        for v in (row.ise, row.iae, row.itae, row.overshoot_pct, row.steady_state_error):
+            assert math.isfinite(v) and v >= 0.0
+
+
+def test_commands_stay_in_the_box_and_trajectories_are_finite(runs) -> None:
+    for name, res in runs.items():
+        assert res.y.shape == (728, 4), name
+        assert np.isfinite(res.y).all() and np.isfinite(res.u).all(), name
+        assert res.u.min() >= -1.0 - 1e-12 and res.u.max() <= 1.0 + 1e-12, name
+
+
+def test_every_controller_settles_on_every_waypoint(rows) -> None:
+    for key, row in rows.items():
+        assert row.steady_state_error < 5e-3, key
+        assert row.overshoot_pct < 6.0, key
+
+
+def test_mimo_apc_ise_within_10_percent_of_the_mpc_oracle(rows) -> None:
+    # Target: within 15 %; measured 5.5 % (x) and 4.3 % (y).
+    for axis in ("x", "y"):
+        for ctrl in ("mimo-apc", "mimo-apc-adaptive"):
+            assert rows[(ctrl, axis)].ise <= 1.10 * rows[("mpc-oracle", axis)].ise, (ctrl, axis)
+
+
+def test_itae_against_pd_as_measured(rows) -> None:
+    # The paper's target (MIMO-APC ITAE >= 39 % below PD) is missed: MIMO-APC is 11-13 %
+    # above PD here. Assert the measured ordering with margin instead.
+    for axis in ("x", "y"):
+        pd_itae = rows[("pd", axis)].itae
+        assert rows[("mimo-apc", axis)].itae <= 1.20 * pd_itae, axis
+        assert rows[("mpc-oracle", axis)].itae <= pd_itae, axis
+
+
+def test_mpc_oracle_has_the_least_ise(rows) -> None:
+    for axis in ("x", "y", "z", "yaw"):
+        best = rows[("mpc-oracle", axis)].ise
+        for ctrl in cd.CONTROLLERS:
+            assert best <= rows[(ctrl, axis)].ise * (1 + 1e-6), (ctrl, axis)
+
+
+def test_adaptation_beats_the_same_wrong_prior_kept_fixed(rows) -> None:
+    controller, plant, _ = drone_scenario()
+    fixed = MimoApc(
+        cd.wrong_prior(),
+        horizon=4,
+        sample_time=controller.sample_time,
+        driver=controller.driver,
+        limits=controller.limits,
+    )
+    res = run_closed_loop(fixed, plant, cd.drone_setpoints())
+    fixed_ise = sum(o.ise for o in summarize(res))
+    adaptive_ise = sum(rows[("mimo-apc-adaptive", o)].ise for o in ("x", "y", "z", "yaw"))
+    assert adaptive_ise < 0.98 * fixed_ise
+
+
+def test_wrong_prior_is_thirty_percent_off() -> None:
+    A, B = paper_drone_arx()
+    prior = cd.wrong_prior()
+    np.testing.assert_allclose(prior.B, 1.3 * B)
+    # the near-unit pole of x is kept, the fast one slowed
+    poles = np.sort(np.roots([1.0, -prior.A[0, 0, 0], -prior.A[1, 0, 0]]).real)
+    true_poles = np.sort(np.roots([1.0, -A[0, 0, 0], -A[1, 0, 0]]).real)
+    assert poles[1] == pytest.approx(true_poles[1])
+    tau, tau_true = (-0.066 / np.log(p[0]) for p in (poles, true_poles))
+    assert tau == pytest.approx(1.3 * tau_true)
+
+
+def test_markdown_table_has_table_1_shape(rows) -> None:
+    md = cd.markdown_table(list(rows.values()))
+    lines = md.strip().splitlines()
+    assert lines[0].startswith("| axis | controller | ISE | IAE | ITAE |")
+    assert len(lines) == 2 + 2 * len(cd.CONTROLLERS)
+    assert "| x | pd |" in md and "| y | mimo-apc |" in md
+
+
+def test_run_quality_shape_registry_and_render(rows, monkeypatch) -> None:
+    monkeypatch.setitem(quality.SCENARIOS, "fixture", lambda seed: list(rows.values()))
+    result = quality.run_quality(["fixture"])
+    assert set(result) == {"rows", "robustness"}
+    assert result["robustness"] == []
+    assert len(result["rows"]) == 16
+    assert set(result["rows"][0]) == {
+        "scenario",
+        "controller",
+        "output",
+        "ise",
+        "iae",
+        "itae",
+        "overshoot_pct",
+        "steady_state_error",
+    }
+    json.dumps(result)
+    md = quality.render_results_md(result)
+    assert "## Scenario `drone-waypoints`" in md and "| x | mimo-apc |" in md
+    assert "Not measured yet" in md
+    with pytest.raises(KeyError):
+        quality.run_quality(["no-such-scenario"])
+    assert "drone-waypoints" in quality.SCENARIOS
