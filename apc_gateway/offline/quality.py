@@ -4,16 +4,19 @@
 
     {"rows": [{"scenario", "controller", "output", "ise", "iae", "itae",
                "overshoot_pct", "steady_state_error"}, ...],
-     "robustness": []}
+     "robustness": [{"controller", "supervision", "draws", "success_share", ...}, ...]}
 
-``"robustness"`` is empty for now (no model-mismatch / noise sweeps are wired yet; the
-key is reserved so that consumers of the JSON need not change when they are).
+``"robustness"`` comes from :func:`~apc_gateway.offline.robustness.run_robustness` (100
+seeded draws of plant mismatch, sensor noise and a nominal-plant prior on the paper's
+tank; MIMO-APC with and without covariance-reset supervision).
 
 Scenarios live in :data:`SCENARIOS`, a registry of ``name -> runner``; a runner takes
-``seed`` and returns a list of :class:`~apc_gateway.offline.comparison_drone.Row`. Only
-the drone flight is registered so far; quadruple-tank scenarios are added with
-:func:`register_scenario`. :func:`render_results_md` turns a result into the markdown of
-``docs/results.md``.
+``seed`` and returns a list of :class:`~apc_gateway.offline.comparison_drone.Row`. The
+drone flight and the quadruple-tank scenarios of
+:func:`~apc_gateway.offline.comparison_tank.full_scenarios` are registered, except
+``nmp-johansson-plus`` (:data:`SLOW_TANK_SCENARIOS`: about 160 s, mostly the oracle MPC
+at horizon 134; run it with ``python -m apc_gateway.offline.comparison_tank``).
+:func:`render_results_md` turns a result into the markdown of ``docs/results.md``.
 """
 
 from __future__ import annotations
@@ -31,10 +34,16 @@ from .comparison_drone import (
     run_drone_comparison,
 )
 from .comparison_drone import SCENARIO as DRONE_SCENARIO
+from .comparison_tank import Scenario as TankScenario
+from .comparison_tank import full_scenarios, run_comparison
+from .robustness import run_robustness
 
 __all__ = [
     "PAPER_TABLE_1",
+    "ROBUSTNESS_DRAWS",
     "SCENARIOS",
+    "SLOW_TANK_SCENARIOS",
+    "TANK_SCENARIOS",
     "ScenarioRunner",
     "register_scenario",
     "render_results_md",
@@ -53,6 +62,39 @@ def register_scenario(name: str, runner: ScenarioRunner) -> None:
 
 
 register_scenario(DRONE_SCENARIO, lambda seed: run_drone_comparison(seed))
+
+SLOW_TANK_SCENARIOS = ("nmp-johansson-plus",)
+"""Tank scenarios left out of the benchmark for their run time (about 160 s)."""
+
+ROBUSTNESS_DRAWS = 100
+
+_ROW_KEYS = (
+    "scenario",
+    "controller",
+    "output",
+    "ise",
+    "iae",
+    "itae",
+    "overshoot_pct",
+    "steady_state_error",
+)
+
+
+def _tank_runner(sc: TankScenario) -> ScenarioRunner:
+    def run(seed: int) -> list[Row]:  # the tank runs are deterministic (noise-free)
+        out = run_comparison([sc])
+        return [Row(**{k: r[k] for k in _ROW_KEYS}) for r in out["rows"]]
+
+    return run
+
+
+TANK_SCENARIOS: dict[str, TankScenario] = {
+    sc.name: sc for sc in full_scenarios() if sc.name not in SLOW_TANK_SCENARIOS
+}
+"""The registered quadruple-tank scenarios, ``name -> Scenario``."""
+
+for _sc in TANK_SCENARIOS.values():
+    register_scenario(_sc.name, _tank_runner(_sc))
 
 _FIELDS = (
     "scenario",
@@ -77,7 +119,10 @@ PAPER_TABLE_1: dict[tuple[str, str], tuple[float, float, float]] = {
 
 
 def run_quality(
-    scenarios: Iterable[str] | None = None, seed: int = 0
+    scenarios: Iterable[str] | None = None,
+    seed: int = 0,
+    *,
+    robustness_draws: int | None = None,
 ) -> dict[str, list[dict[str, Any]]]:
     """Run the benchmark.
 
@@ -86,12 +131,18 @@ def run_quality(
     scenarios : iterable of str, optional
         Names from :data:`SCENARIOS`; all of them by default.
     seed : int
-        Passed to every runner (the drone flight is deterministic).
+        Passed to every runner (the drone flight and the tank runs are deterministic) and
+        to the robustness sweep.
+    robustness_draws : int, optional
+        Draws of the robustness sweep; ``0`` skips it (``"robustness": []``). Default:
+        :data:`ROBUSTNESS_DRAWS` for the full benchmark (``scenarios`` not given), ``0``
+        when a subset of scenarios is asked for (a quick partial run does not pay for the
+        sweep, about 6 s).
 
     Returns
     -------
     dict
-        ``{"rows": [...], "robustness": []}`` (module documentation); floats are plain
+        ``{"rows": [...], "robustness": [...]}`` (module documentation); floats are plain
         Python floats.
 
     Raises
@@ -108,7 +159,10 @@ def run_quality(
         for row in SCENARIOS[name](seed):
             d = row.as_dict()
             rows.append({k: (float(d[k]) if k not in _FIELDS[:3] else d[k]) for k in _FIELDS})
-    return {"rows": rows, "robustness": []}
+    if robustness_draws is None:
+        robustness_draws = ROBUSTNESS_DRAWS if scenarios is None else 0
+    robustness = run_robustness(robustness_draws, seed) if robustness_draws > 0 else []
+    return {"rows": rows, "robustness": robustness}
 
 
 def _rows_of(result: Mapping[str, Sequence[Mapping[str, Any]]]) -> list[Row]:
@@ -133,8 +187,11 @@ def render_results_md(result: Mapping[str, Sequence[Mapping[str, Any]]]) -> str:
     scenarios = list(dict.fromkeys(r.scenario for r in rows))
     if DRONE_SCENARIO in scenarios:
         lines += _drone_section([r for r in rows if r.scenario == DRONE_SCENARIO])
+    tank = [s for s in scenarios if s in TANK_SCENARIOS]
+    if tank:
+        lines += _tank_section(rows, tank)
     for scen in scenarios:
-        if scen != DRONE_SCENARIO:
+        if scen != DRONE_SCENARIO and scen not in TANK_SCENARIOS:
             lines += [
                 f"## Scenario `{scen}`",
                 "",
@@ -260,11 +317,88 @@ def _drone_section(rows: list[Row]) -> list[str]:
     ]
 
 
+def _tank_section(rows: list[Row], names: list[str]) -> list[str]:
+    out = [
+        "## Quadruple tank",
+        "",
+        "Plant: the nonlinear `QuadTankModel` (Johansson 2000, the paper's eqs. (48)-(51)) "
+        "at T = 1 s, noise-free, starting at rest at the equilibrium of the set's nominal "
+        "pump voltages; pumps limited to [0, 10] V and 1 V/s for every controller. "
+        "Scenarios and controllers as documented in `apc_gateway.offline.comparison_tank` "
+        "(`full_scenarios`): setpoint steps on both levels, a valve change and a step "
+        "back. Controllers: `mimo-apc-adaptive` (prior fitted to a PRBS test on the "
+        "plant, Np = 4 unless its nominal loop is unstable, then the automatic horizon), "
+        "`siso-apc` (its diagonal), `pi` (Johansson's P- PI rescaled to the set), "
+        "`mpc-oracle` (condensed MPC on the true linearisation, four levels measured).",
+        "",
+        "Left out of this benchmark for run time: "
+        + ", ".join(f"`{n}`" for n in SLOW_TANK_SCENARIOS)
+        + " (Johansson P+, non-minimum phase; about 160 s, mostly the oracle MPC; run "
+        "`python -m apc_gateway.offline.comparison_tank` for it).",
+        "",
+        "Indices per output over the whole run (ISE, IAE, ITAE with t from 0); overshoot "
+        "the largest over that output's steps in % of the step; steady-state error the "
+        "largest mean |e| over the last 10 % of every window between events.",
+        "",
+    ]
+    for name in names:
+        sc = TANK_SCENARIOS[name]
+        phase = "minimum phase" if sc.minimum_phase else "non-minimum phase"
+        out += [
+            f"### Scenario `{name}`",
+            "",
+            f"Set `{sc.params}`, start g = {sc.gamma}, {phase}, {sc.duration:g} s.",
+            "",
+            *_full_table(r for r in rows if r.scenario == name),
+        ]
+    return out
+
+
 def _robustness_section(robustness: Sequence[Mapping[str, Any]]) -> list[str]:
     out = ["## Robustness", ""]
     if not robustness:
         return [*out, "Not measured yet (the `robustness` list of the JSON is empty).", ""]
-    keys = list(dict.fromkeys(itertools.chain.from_iterable(robustness)))
-    out += ["| " + " | ".join(keys) + " |", "|" + "---|" * len(keys)]
-    out += ["| " + " | ".join(str(r.get(k, "")) for k in keys) + " |" for r in robustness]
+    out += [
+        "Sweep of `apc_gateway.offline.robustness.run_robustness` on the paper's "
+        "quadruple tank (T = 1 s), seeded draws: pump gains k1, k2 and outlet areas a1..a4 "
+        "of the plant each scaled by an independent factor uniform in [0.7, 1.3] (gains "
+        "and time constants); sensor noise std uniform in [0, 0.01] V; cold start from a "
+        "poor prior, the model fitted on the nominal plant (never on the drawn one). Each "
+        "plant starts at rest where its lower levels equal the nominal ones; setpoint "
+        "steps +0.5 V on y1 at 10 s, +0.5 V on y2 at 130 s, both back at 250 s, 360 s. "
+        "MIMO-APC as in the tank comparison (adaptation on, delta form, Np = 4 chosen "
+        "from the prior), with the covariance-reset supervision (threshold 0.15 V) on or "
+        "off, nothing else different.",
+        "",
+        "Success: finite; over the last 20 % of every step window |e| < 0.1 V (1 % of "
+        "range) on the noise-free outputs, no tank at its rim or lower tank empty, and "
+        "each pump's peak-to-peak below 1 V (no sustained oscillation). Target: at "
+        "least 95 % with supervision.",
+        "",
+        "| controller | supervision | draws | horizon | success share | failed draws | "
+        "median worst tail error (V) | covariance resets |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for r in robustness:
+        fails = r.get("failures", [])
+        worst = r.get("worst_error_median", float("nan"))
+        out.append(
+            f"| {r['controller']} | {'on' if r.get('supervision') else 'off'} | "
+            f"{r['draws']} | {r.get('horizon', '')} | {100 * r['success_share']:.1f} % | "
+            f"{', '.join(map(str, fails)) if fails else 'none'} | {_fmt(worst, 4)} | "
+            f"{r.get('covariance_resets', '')} |"
+        )
+    known = {
+        "controller",
+        "supervision",
+        "draws",
+        "horizon",
+        "success_share",
+        "failures",
+        "covariance_resets",
+    }
+    extra = [k for k in dict.fromkeys(itertools.chain.from_iterable(robustness)) if k not in known]
+    extra = [k for k in extra if k != "worst_error_median"]
+    if extra:
+        out += ["", "Other fields: " + ", ".join(f"`{k}`" for k in extra) + "."]
     return [*out, ""]
