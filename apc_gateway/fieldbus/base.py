@@ -10,8 +10,9 @@ not with a usable value).
 from __future__ import annotations
 
 import enum
+import logging
 import math
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Protocol, runtime_checkable
 
@@ -20,6 +21,7 @@ __all__ = [
     "FieldbusError",
     "FieldbusTimeout",
     "InvalidCommandError",
+    "LinkBackoff",
     "NotConnectedError",
     "Quality",
     "Reading",
@@ -103,6 +105,96 @@ class InvalidCommandError(ValueError):
     def __init__(self, signal: str, message: str) -> None:
         super().__init__(f"{signal}: {message}")
         self.signal = signal
+
+
+class LinkBackoff:
+    """Reconnection schedule and edge-logged link faults, shared by the adapters.
+
+    The first attempt after a healthy period is immediate; each further failure doubles
+    the interval from ``initial_s`` up to ``max_s``; success resets it. A fault is logged
+    at ERROR when it starts (or when its ``kind`` changes, e.g. from "refused" to "wrong
+    password"), at DEBUG while it lasts and at INFO on recovery, with how long it lasted.
+
+    Parameters
+    ----------
+    label : str
+        Prefix of the log lines, e.g. ``"Modbus 10.0.0.5:502 (unit 1)"``.
+    initial_s, max_s : float
+        First and largest interval between attempts (s).
+    clock : callable
+        Monotonic clock (s).
+    logger : logging.Logger
+        The adapter's logger.
+    """
+
+    def __init__(
+        self,
+        label: str,
+        initial_s: float,
+        max_s: float,
+        clock: Callable[[], float],
+        logger: logging.Logger,
+    ) -> None:
+        self.label = label
+        self.initial_s = initial_s
+        self.max_s = max_s
+        self._clock = clock
+        self._log = logger
+        self.next_attempt = -math.inf
+        self.delay = initial_s
+        self.fault_since: float | None = None
+        self.fault_kind = ""
+
+    def wait(self) -> float:
+        """Seconds until the next attempt is due (<= 0: now)."""
+        return self.next_attempt - self._clock()
+
+    def allow_now(self) -> None:
+        """Let the next call try at once (e.g. after a cancelled request)."""
+        self.next_attempt = self._clock()
+
+    def fault(self, reason: str, kind: str = "") -> None:
+        """Record a fault (logged on the edge)."""
+        if self.fault_since is None or (kind and kind != self.fault_kind):
+            if self.fault_since is None:
+                self.fault_since = self._clock()
+            self.fault_kind = kind
+            self._log.error(
+                "%s: %s; reconnecting with backoff %g..%g s",
+                self.label,
+                reason,
+                self.initial_s,
+                self.max_s,
+            )
+        else:
+            self._log.debug("%s still down: %s", self.label, reason)
+
+    def failed_attempt(self, reason: str, kind: str = "") -> None:
+        """A connection attempt failed: record it and back off."""
+        self.fault(reason, kind)
+        self._back_off()
+
+    def dropped(self, reason: str) -> None:
+        """A working link failed: retry at once the first time, then back off."""
+        first = self.fault_since is None
+        self.fault(reason)
+        if first:
+            self.next_attempt = self._clock()
+        else:
+            self._back_off()
+
+    def _back_off(self) -> None:
+        self.next_attempt = self._clock() + self.delay
+        self.delay = min(2 * self.delay, self.max_s)
+
+    def recovered(self) -> None:
+        """The link works: reset the interval; log the recovery once."""
+        self.delay = self.initial_s
+        if self.fault_since is not None:
+            down = self._clock() - self.fault_since
+            self.fault_since = None
+            self.fault_kind = ""
+            self._log.info("%s: communication restored after %.3f s", self.label, down)
 
 
 def round_half_away(x: float) -> int:

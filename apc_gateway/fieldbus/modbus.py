@@ -66,6 +66,7 @@ from .base import (
     FieldbusError,
     FieldbusTimeout,
     InvalidCommandError,
+    LinkBackoff,
     NotConnectedError,
     Quality,
     Reading,
@@ -476,9 +477,13 @@ class ModbusAdapter:
         self._inflight: asyncio.Timeout | None = None
         self._closed = False
         self._ever_connected = False
-        self._next_attempt = -math.inf
-        self._delay = settings.reconnect_initial_s
-        self._fault_since: float | None = None
+        self._link = LinkBackoff(
+            f"Modbus {self._where}",
+            settings.reconnect_initial_s,
+            settings.reconnect_max_s,
+            clock,
+            _log,
+        )
         self._block_faults: dict[tuple[str, int], int] = {}
 
     # ------------------------------------------------------------------ properties
@@ -630,7 +635,7 @@ class ModbusAdapter:
             return
         if self._client is not None:  # the peer closed the connection while idle
             self._drop("connection closed by the device")
-        wait = self._next_attempt - self._clock()
+        wait = self._link.wait()
         if wait > 0:
             raise NotConnectedError(
                 f"Modbus {self._where}: not connected ({self.stats.last_error}); "
@@ -678,10 +683,7 @@ class ModbusAdapter:
         if not (ok and client is not None and client.connected and not self._link_lost):
             self._discard_client()
             self.stats.connect_failures += 1
-            now = self._clock()
-            self._next_attempt = now + self._delay
-            self._fault(f"cannot connect: {reason}")
-            self._delay = min(2 * self._delay, s.reconnect_max_s)
+            self._fault(f"cannot connect: {reason}", attempt=True)
             raise NotConnectedError(f"Modbus {self._where}: {reason}")
         if self._ever_connected:
             self.stats.reconnects += 1
@@ -718,35 +720,18 @@ class ModbusAdapter:
     def _drop(self, reason: str) -> None:
         """Give up the connection after a fault; schedule the reconnection."""
         self._discard_client()
-        first = self._fault_since is None
-        self._fault(reason)
-        now = self._clock()
-        if first:  # the first attempt after a healthy period is immediate
-            self._next_attempt = now
-        else:
-            self._next_attempt = now + self._delay
-            self._delay = min(2 * self._delay, self._settings.reconnect_max_s)
-
-    def _fault(self, reason: str) -> None:
         self.stats.last_error = reason
-        if self._fault_since is None:
-            self._fault_since = self._clock()
-            _log.error(
-                "Modbus %s: %s; reconnecting with backoff %g..%g s",
-                self._where,
-                reason,
-                self._settings.reconnect_initial_s,
-                self._settings.reconnect_max_s,
-            )
+        self._link.dropped(reason)
+
+    def _fault(self, reason: str, *, attempt: bool = False) -> None:
+        self.stats.last_error = reason
+        if attempt:
+            self._link.failed_attempt(reason)
         else:
-            _log.debug("Modbus %s still down: %s", self._where, reason)
+            self._link.fault(reason)
 
     def _recovered(self) -> None:
-        self._delay = self._settings.reconnect_initial_s
-        if self._fault_since is not None:
-            down = self._clock() - self._fault_since
-            self._fault_since = None
-            _log.info("Modbus %s: communication restored after %.3f s", self._where, down)
+        self._link.recovered()
 
     # ------------------------------------------------------------------ requests
     async def _execute(self, method: str, *args: Any, **kwargs: Any) -> Any:
@@ -788,7 +773,7 @@ class ModbusAdapter:
         except asyncio.CancelledError:
             # the caller gave up: the reply may still come, so this link is unusable
             self._discard_client()
-            self._next_attempt = self._clock()
+            self._link.allow_now()
             raise
         except Exception as exc:  # pymodbus exceptions and anything else it may raise
             self._drop(f"{what} failed: {exc}")

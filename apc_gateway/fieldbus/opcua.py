@@ -95,6 +95,7 @@ from .base import (
     FieldbusError,
     FieldbusTimeout,
     InvalidCommandError,
+    LinkBackoff,
     NotConnectedError,
     Quality,
     Reading,
@@ -488,10 +489,9 @@ class OpcUaAdapter:
         self._background: set[asyncio.Task[None]] = set()
         self._closed = False
         self._ever_connected = False
-        self._next_attempt = -math.inf
-        self._delay = plant.reconnect_initial_s
-        self._fault_since: float | None = None
-        self._fault_kind = ""
+        self._link = LinkBackoff(
+            f"OPC UA {self._where}", plant.reconnect_initial_s, plant.reconnect_max_s, clock, _log
+        )
         self._bad_signals: dict[str, str] = {}
 
     # ------------------------------------------------------------------ properties
@@ -663,7 +663,7 @@ class OpcUaAdapter:
             self._drop("connection closed by the server")
         task = self._connect_task
         if task is None:
-            wait = self._next_attempt - self._clock()
+            wait = self._link.wait()
             if wait > 0:
                 raise NotConnectedError(
                     f"OPC UA {self._where}: not connected ({self.stats.last_error}); "
@@ -717,12 +717,11 @@ class OpcUaAdapter:
             err = FieldbusError(f"OPC UA {self._where}: {reason}")
         if err is not None:
             self.stats.connect_failures += 1
-            self._next_attempt = self._clock() + self._delay
             # a refusal is logged at ERROR whenever its reason changes (an operator
             # must see "wrong password" even if the fault started as "refused")
             kind = reason if isinstance(err, OpcUaSecurityError | OpcUaNodeError) else ""
-            self._fault(reason, kind)
-            self._delay = min(2 * self._delay, self._plant.reconnect_max_s)
+            self.stats.last_error = reason
+            self._link.failed_attempt(reason, kind)
             return err
         assert session is not None
         if self._closed:
@@ -1173,38 +1172,11 @@ class OpcUaAdapter:
     def _drop(self, reason: str) -> None:
         """Give up the session after a fault; schedule the reconnection."""
         self._discard_session()
-        first = self._fault_since is None
-        self._fault(reason, "")
-        now = self._clock()
-        if first:  # the first attempt after a healthy period is immediate
-            self._next_attempt = now
-        else:
-            self._next_attempt = now + self._delay
-            self._delay = min(2 * self._delay, self._plant.reconnect_max_s)
-
-    def _fault(self, reason: str, kind: str) -> None:
         self.stats.last_error = reason
-        if self._fault_since is None or (kind and kind != self._fault_kind):
-            if self._fault_since is None:
-                self._fault_since = self._clock()
-            self._fault_kind = kind
-            _log.error(
-                "OPC UA %s: %s; reconnecting with backoff %g..%g s",
-                self._where,
-                reason,
-                self._plant.reconnect_initial_s,
-                self._plant.reconnect_max_s,
-            )
-        else:
-            _log.debug("OPC UA %s still down: %s", self._where, reason)
+        self._link.dropped(reason)
 
     def _recovered(self) -> None:
-        self._delay = self._plant.reconnect_initial_s
-        if self._fault_since is not None:
-            down = self._clock() - self._fault_since
-            self._fault_since = None
-            self._fault_kind = ""
-            _log.info("OPC UA %s: communication restored after %.3f s", self._where, down)
+        self._link.recovered()
 
     def _log_quality(self, values: Mapping[str, SignalValue]) -> None:
         """Log signals whose status became non-Good or changed (grouped), and recoveries."""

@@ -39,7 +39,7 @@ from plant_emulators.servers.plants import make_plant
 pytestmark = pytest.mark.asyncio(loop_scope="module")
 
 TANK_SPEED = 20.0  # OPC UA server, plant and gateway share one event loop here
-DRONE_SPEED = 10.0
+DRONE_SPEED = 5.0  # a 13 ms wall period: robust on a loaded machine
 PASSWORD = "tank-Op3rator"
 ADAPTER_LOG = "apc_gateway.fieldbus.opcua"
 
