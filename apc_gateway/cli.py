@@ -44,6 +44,16 @@ def _positive_int(text: str) -> int:
     return value
 
 
+def _non_negative_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a whole number, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {value}")
+    return value
+
+
 def _positive_float(text: str) -> float:
     try:
         value = float(text)
@@ -164,6 +174,24 @@ def _build_parser() -> argparse.ArgumentParser:
         metavar="FILE",
         help="also write the Markdown tables (docs/results.md)",
     )
+    quality.add_argument(
+        "--report",
+        type=Path,
+        metavar="DIR",
+        help="write results.md with the tables and one PNG plot per scenario here",
+    )
+    quality.add_argument(
+        "--scenario",
+        action="append",
+        metavar="NAME",
+        help="run only this scenario (repeatable; default all; the sweep then needs --draws)",
+    )
+    quality.add_argument(
+        "--draws",
+        type=_non_negative_int,
+        metavar="N",
+        help="robustness draws (default 100 for all scenarios, 0 with --scenario)",
+    )
     gw = bsub.add_parser("gateway", help="N tank loops against emulators at 100 ms")
     gw.add_argument(
         "--loops",
@@ -221,7 +249,20 @@ def _cmd_simulate_config(args: argparse.Namespace) -> int:
         "outputs": [row.__dict__ for row in rows],
     }
     if args.report is not None:
-        report["report"] = str(write_report(args.report, report, result))
+        try:
+            marks = [
+                (ev.t, ", ".join(f"{k} {v:g}" for k, v in ev.flow_ratios.items()))
+                for ev in scenario.sorted_events()
+                if ev.flow_ratios
+            ] + [
+                (ev.t, ", ".join(f"{k} {v:+g}" for k, v in ev.output_disturbance.items()))
+                for ev in scenario.sorted_events()
+                if ev.output_disturbance
+            ]
+            report["report"] = str(write_report(args.report, report, result, marks))
+        except OSError as exc:
+            print(f"apc-gateway simulate: cannot write the report: {exc}", file=sys.stderr)
+            return 2
     if args.json:
         print(json.dumps(report))
         return 0
@@ -505,12 +546,34 @@ def _cmd_bench_controller(args: argparse.Namespace) -> int:
 
 
 def _cmd_bench_quality(args: argparse.Namespace) -> int:
-    from apc_gateway.offline.quality import render_results_md, run_quality
+    from apc_gateway.offline.quality import (
+        SCENARIOS,
+        render_results_md,
+        run_quality,
+        scenario_events,
+    )
+    from apc_gateway.offline.report import write_quality_report
 
-    result = run_quality()
+    unknown = [n for n in args.scenario or () if n not in SCENARIOS]
+    if unknown:
+        print(
+            f"apc-gateway bench quality: --scenario: unknown {', '.join(unknown)}; "
+            f"known: {', '.join(SCENARIOS)}",
+            file=sys.stderr,
+        )
+        return 2
+    traces: dict | None = {} if args.report is not None else None
+    result = run_quality(args.scenario, robustness_draws=args.draws, traces=traces)
     markdown = render_results_md(result)
-    if args.write_results is not None:
-        args.write_results.write_text(markdown, encoding="utf-8")
+    try:
+        if args.write_results is not None:
+            args.write_results.write_text(markdown, encoding="utf-8")
+        if args.report is not None and traces is not None:
+            written = write_quality_report(args.report, markdown, traces, scenario_events())
+            print(f"report written to {written}", file=sys.stderr)
+    except OSError as exc:
+        print(f"apc-gateway bench quality: cannot write the report: {exc}", file=sys.stderr)
+        return 2
     if args.json:
         print(json.dumps(result))
     else:

@@ -53,6 +53,11 @@ def _broken(tmp_path: Path, old: str, new: str, name: str = "tank.toml") -> Path
         ),
         ("forgetting = 1.0", "forgeting = 1.0", "controller.adaptation.forgeting: unknown key"),
         (
+            "reset_holdoff = 20",
+            "reset_holdoff = 20\nreset_skip = -1",
+            "controller.adaptation.reset_skip: must be >= 0, got -1",
+        ),
+        (
             "address = 106,",
             "address = 4,",
             "outputs[0].setpoint_modbus: table 'input' cannot be written",

@@ -57,7 +57,11 @@ def test_drone_scenario_reaches_every_waypoint(capsys):
 @pytest.mark.parametrize(
     ("argv", "message"),
     [
-        (["--scenario", "nope"], "no such scenario (shipped: drone-waypoints, tank-min-phase)"),
+        (
+            ["--scenario", "nope"],
+            "no such scenario (shipped: drone-waypoints, tank-disturbance, tank-min-phase, "
+            "tank-valve-30s)",
+        ),
         (["--scenario", "drone-waypoints"], "the loop has 2 outputs and 2 inputs, the plant 4"),
         (["--scenario", "tank-min-phase", "--plant", "drone"], "does not match scenario"),
         ([], "a loop file needs --scenario NAME"),
@@ -78,3 +82,38 @@ def test_scenario_files_are_validated_with_key_paths(tmp_path):
         load_scenario(str(bad))
     assert f"{bad}: events[0].t: must be >= 0, got -1" in info.value.errors
     assert f"{bad}: events[0].mod: unknown key (check the spelling)" in info.value.errors
+
+
+def _simulate(name: str):
+    import asyncio
+
+    from apc_gateway.config import load_loop_config
+    from apc_gateway.offline.loop_sim import simulate_loop
+
+    cfg = load_loop_config(ROOT / "configs" / "quadtank-modbus.toml")
+    return asyncio.run(simulate_loop(cfg, load_scenario(name)))[0]
+
+
+def test_valve_change_at_30_s_scenario_tracks_the_steps_after_it():
+    res = _simulate("tank-valve-30s")
+    err = np.abs(res.y - res.ysp)
+    # measured: mean |e| 0.004-0.005 V (noise 0.002 V) at the end of each window after it
+    for end in (99, 199, 399):
+        assert err[end - 10 : end].mean(axis=0).max() < 0.02, end
+    assert res.resets == 0  # a slow valve change is not an outlier
+
+
+def test_sensor_step_scenario_resets_and_holds_the_measured_level():
+    res = _simulate("tank-disturbance")
+    assert res.reset_times == (60.0, 200.0)  # one reset per edge of the +0.3 V offset
+    dev = np.abs(res.y - res.ysp)
+    for end in (
+        199,
+        259,
+        359,
+    ):  # back on the setpoint before each event (measured 0.003-0.005 V, noise 0.005 V)
+        assert dev[end - 10 : end, 0].mean() < 0.03, end
+    # the +0.5 V step after the two resets: measured overshoot 9.4 % (noise above the dead
+    # zone); 30 % when the samples right after a reset were fitted
+    step = res.y[260:, 0]
+    assert (step.max() - 6.0) / 0.5 < 0.15

@@ -280,6 +280,7 @@ class AdaptationConfig(_Model):
     p0: PositiveFloat = 10.0
     reset_threshold: PositiveFloat | list[PositiveFloat] | None = None
     reset_holdoff: Annotated[int, Field(ge=0)] = 20
+    reset_skip: Annotated[int, Field(ge=0, le=100)] | None = None
     trace_max: PositiveFloat | None = None
     dead_zone: Annotated[float, Field(ge=0, allow_inf_nan=False)] = 0.0
 

@@ -35,7 +35,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from typing import Literal
 
 import numpy as np
@@ -225,6 +225,9 @@ class MimoApc:
                 else y_init - model.A.sum(axis=0) @ y_init - model.B.sum(axis=0) @ u_init
             )
             theta0 = np.vstack([theta0, c0])
+        if adaptation is not None and adaptation.reset_skip is None:
+            # after an error-triggered reset, the outlier stays in the regressor n samples
+            adaptation = replace(adaptation, reset_skip=n)
         self._settings = adaptation
         # In absolute modes the estimator updates the predictor's model rows in place.
         storage = None if offset == "delta" else self._M.T

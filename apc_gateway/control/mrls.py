@@ -76,6 +76,15 @@ class AdaptationSettings:
         No update while every ``|e_i|`` is at most this (output units); 0 disables.
     frozen : bool
         Start with adaptation frozen (prediction errors are still computed).
+    reset_skip : int or None
+        Samples after an error-triggered reset that are not fitted either (nor supervised).
+        The sample that triggered the reset is never fitted, but it stays in the regressor
+        of the next ``n`` samples (``n`` the output order of the model); fitting those
+        would teach the fresh, large covariance the outlier (measured on the paper's tank
+        with a +0.3 V step on a level sensor, ``tests/offline/test_supervision_outlier.py``:
+        the next setpoint step overshoots 25.6 % with 0, 0.0 % with 2). ``None`` selects
+        ``n`` (:class:`~apc_gateway.control.MimoApc` fills it in; a bare :class:`Mrls`
+        treats ``None`` as 0).
     """
 
     forgetting: float = 1.0
@@ -85,6 +94,7 @@ class AdaptationSettings:
     trace_max: float | None = None
     dead_zone: float | tuple[float, ...] = 0.0
     frozen: bool = False
+    reset_skip: int | None = None
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.forgetting) and 0.0 < self.forgetting <= 1.0):
@@ -94,6 +104,8 @@ class AdaptationSettings:
         if self.trace_max is not None and not (self.trace_max > 0.0):
             raise ParameterError(f"trace_max must be > 0, got {self.trace_max!r}")
         positive_int(self.reset_holdoff, "reset_holdoff", minimum=0)
+        if self.reset_skip is not None:
+            positive_int(self.reset_skip, "reset_skip", minimum=0)
 
 
 @dataclass(frozen=True)
@@ -192,6 +204,8 @@ class Mrls:
         self.last_error = np.zeros(self.r)
         self.updated = False
         self._last_reset = -(10**9)
+        self._skip = int(settings.reset_skip or 0)
+        self._no_fit_until = -(10**9)
         self.events: deque[AdaptationEvent] = deque(maxlen=256)
 
     # ------------------------------------------------------------ covariance
@@ -248,16 +262,18 @@ class Mrls:
         e = _dgemv(-1.0, self.theta, psi, beta=1.0, y=y, trans=1)  # y - Theta^T psi (new)
         self.last_error = e
         self.updated = False
-        if self.frozen or not adapt:
+        if self.frozen or not adapt or self.samples <= self._no_fit_until:
             return e
         inv_thr = self._inv_threshold
         if inv_thr is not None and self.samples - self._last_reset > self.settings.reset_holdoff:
             w = e * inv_thr
             ratio = abs(float(w[_idamax(w)]))
             if ratio > 1.0:
-                # The sample that reveals the change (or an outlier) is not fitted: the
-                # reset covariance adapts from the next, consistent, samples.
+                # The sample that reveals the change (or an outlier) is not fitted, nor
+                # the next reset_skip ones whose regressor still holds it: the reset
+                # covariance adapts from consistent samples.
                 self.reset_covariance("prediction_error", ratio)
+                self._no_fit_until = self.samples + self._skip
                 return e
         if self._use_dead_zone and (np.abs(e) <= self._dead_zone).all():
             return e
@@ -316,6 +332,7 @@ class Mrls:
             "trace_bound_count": self.trace_bound_count,
             "samples_since_reset": min(self.samples - self._last_reset, 10**9),
             "trace_bounded": self.trace_bounded,
+            "skip_left": max(self._no_fit_until - self.samples, 0),
         }
 
     def restore(self, state: dict[str, np.ndarray | int | float | bool]) -> None:
@@ -340,3 +357,5 @@ class Mrls:
         gap = int(state.get("samples_since_reset", 10**9))  # type: ignore[call-overload]
         self._last_reset = self.samples - max(gap, 0)
         self.trace_bounded = bool(state.get("trace_bounded", False))
+        skip_left = int(state.get("skip_left", 0))  # type: ignore[call-overload]
+        self._no_fit_until = self.samples + max(skip_left, 0) if skip_left > 0 else -(10**9)

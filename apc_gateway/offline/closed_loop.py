@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import itertools
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -32,6 +32,11 @@ class ClosedLoopResult:
     sample_time : float
         Seconds.
     output_names, input_names : tuple of str
+    reset_times : tuple of float
+        Plant times (s) of the samples at which the covariance was reset (empty for a
+        controller without adaptation).
+    u_min, u_max : ndarray, shape (s,), or None
+        The absolute input limits the controller worked with, if it has any.
     """
 
     t: np.ndarray
@@ -43,6 +48,9 @@ class ClosedLoopResult:
     sample_time: float
     output_names: tuple[str, ...]
     input_names: tuple[str, ...]
+    reset_times: tuple[float, ...] = ()
+    u_min: np.ndarray | None = field(default=None, compare=False)
+    u_max: np.ndarray | None = field(default=None, compare=False)
 
 
 def run_closed_loop(
@@ -65,10 +73,15 @@ def run_closed_loop(
     e_log = np.empty((N, controller.r))
     y = plant.outputs()
     resets0 = controller.diagnostics.resets
+    seen = resets0
+    reset_times: list[float] = []
     for k in range(N):
         y_log[k] = y
         u = controller.step(y, setpoints[k])
         e_log[k] = controller.estimator.last_error
+        if controller.diagnostics.resets != seen:
+            seen = controller.diagnostics.resets
+            reset_times.append(k * T)
         u_log[k] = u
         y = plant.step(u, T)
     return ClosedLoopResult(
@@ -81,6 +94,9 @@ def run_closed_loop(
         sample_time=T,
         output_names=tuple(plant.output_names),
         input_names=tuple(plant.input_names),
+        reset_times=tuple(reset_times),
+        u_min=np.array(controller.limits.u_min, dtype=float),
+        u_max=np.array(controller.limits.u_max, dtype=float),
     )
 
 

@@ -30,6 +30,20 @@ Controllers
     total ISE of the flight (:func:`tune_mpc_r`), constant reference (no preview of the
     next waypoint, like the other controllers).
 
+Scenario ``"drone-waypoints-tuned-driver"``
+------------------------------------------
+The same flight, plant, box, model, ``Np = 4`` and adaptation for ``"mimo-apc"`` and
+``"mimo-apc-adaptive"``, but each axis' first-order driver time constant is tuned by the
+PD's objective and constraint (:func:`tune_apc_driver`, :data:`DOCUMENTED_APC_TAUS`,
+:data:`TUNED_DRIVER_NOTE_MD`): minimum ITAE of that axis' flight step sizes, each 12 s
+from rest, overshoot at most 5 %. The main scenario keeps the paper's ``tau = 0.3 s``,
+so the PD there is tuned for the comparison's objective and the APC is not; this one
+tunes both the same way (:func:`run_drone_tuned_driver`). Search in ``log tau`` over
+:data:`APC_TAU_BOUNDS` ``= [T/2, 3 s]``, 9-point grid then bounded Brent; result
+``tau = 0.068 s`` for x and y and ``0.033 s`` (the lower bound) for z and yaw. The taus
+are tuned on the fixed model; ``"mimo-apc-adaptive"`` with them overshoots more than 5 %
+on the flight (7.3 % on x and y, 18.6 % on yaw).
+
 Indices per output: ``ISE = T sum e^2``, ``IAE = T sum |e|``, ``ITAE = T sum t |e|`` over
 the whole 48 s flight with ``t`` from 0, the largest overshoot over the setpoint steps (%
 of each step) and the steady-state error, the largest ``|e|`` at the last sample of each
@@ -45,6 +59,8 @@ from dataclasses import asdict, dataclass
 from functools import lru_cache
 
 import numpy as np
+from numpy.typing import ArrayLike
+from scipy.optimize import minimize_scalar
 
 from apc_gateway.baselines import (
     CondensedMpc,
@@ -54,7 +70,16 @@ from apc_gateway.baselines import (
     arx_to_state_space,
     tune_pd_min_itae,
 )
-from apc_gateway.control import AdaptationSettings, ArxModel
+from apc_gateway.control import (
+    ActuatorLimits,
+    AdaptationSettings,
+    ArxModel,
+    DriverBlock,
+    MimoApc,
+    ParameterError,
+    itae,
+    overshoot,
+)
 from plant_emulators.models import (
     DRONE_SAMPLE_TIME,
     DRONE_TRANSFER_FUNCTIONS,
@@ -63,31 +88,51 @@ from plant_emulators.models import (
 )
 
 from .closed_loop import ClosedLoopResult, run_closed_loop, summarize
-from .scenarios import DRONE_SEGMENT_S, DRONE_WAYPOINTS, drone_scenario
+from .scenarios import DRONE_SEGMENT_S, DRONE_WAYPOINTS
 
 __all__ = [
     "ADAPTIVE_SETTINGS",
+    "APC_TAU_BOUNDS",
     "CONTROLLERS",
+    "DOCUMENTED_APC_TAUS",
     "DOCUMENTED_PD_GAINS",
     "MPC_HORIZON",
     "MPC_R_GRID",
+    "PAPER_TAU",
     "SCENARIO",
+    "SCENARIO_TUNED",
+    "TUNED_CONTROLLERS",
+    "TUNED_DRIVER_NOTE_MD",
+    "ApcTauTuning",
     "Row",
     "drone_setpoints",
     "drone_step_sizes",
     "markdown_table",
     "rows_of",
     "run_drone_comparison",
+    "run_drone_tuned_driver",
+    "score_apc_steps",
     "simulate",
     "true_drone_arx",
+    "tune_apc_axis",
+    "tune_apc_driver",
     "tune_drone_pd",
     "tune_mpc_r",
     "wrong_prior",
 ]
 
 SCENARIO = "drone-waypoints"
+SCENARIO_TUNED = "drone-waypoints-tuned-driver"
 CONTROLLERS = ("mimo-apc", "mimo-apc-adaptive", "pd", "mpc-oracle")
+TUNED_CONTROLLERS = ("mimo-apc", "mimo-apc-adaptive")
+"""Controllers of :data:`SCENARIO_TUNED` (same names; the scenario carries the variant)."""
 U_MIN, U_MAX = -1.0, 1.0
+APC_HORIZON = 4
+PAPER_TAU = 0.3
+"""The paper's driver time constant (s), every axis, of the main scenario."""
+APC_TAU_BOUNDS = (DRONE_SAMPLE_TIME / 2.0, 3.0)
+"""Search interval of the driver time constant (s), see :func:`tune_apc_driver`."""
+OVERSHOOT_MAX = 5.0
 MPC_HORIZON = 10
 MPC_R_GRID = tuple(float(v) for v in np.logspace(-6, 0, 13))
 """Move weights ``r`` (``R = r I``, ``Q = I``) searched for the minimum total ISE."""
@@ -107,6 +152,35 @@ DOCUMENTED_PD_GAINS = (
     PidGains(kp=4.274, td=0.0211, n=10.0),
 )
 """The tuned drone PD gains as documented (x, y, z, yaw); :func:`tune_drone_pd` recomputes."""
+
+DOCUMENTED_APC_TAUS = (0.06802, 0.06802, 0.033, 0.033)
+"""Tuned driver time constants (s) as documented (x, y, z, yaw); :func:`tune_apc_driver`
+recomputes. z and yaw sit on the lower bound of :data:`APC_TAU_BOUNDS`."""
+
+TUNED_DRIVER_NOTE_MD = (
+    "Scenario `drone-waypoints-tuned-driver` tunes the MIMO-APC the way the PD is tuned. "
+    "Its only tuned parameter is the time constant tau of each axis' first-order driver "
+    "(model of eqs. (43)-(47), Np = 4 and box [-1, 1] unchanged). The objective and "
+    "method are the PD's: minimum ITAE summed over the axis' step sizes of the flight "
+    "(x, y: 1 and 2 m; z: 0.5 and 1 m; yaw: 0.5 and 1.5 rad), each a 12 s step from rest "
+    "on the same plant and box, subject to overshoot <= 5 %. The search runs in log tau "
+    "over [T/2, 3 s] = [0.033, 3] s: a 9-point grid, then a bounded Brent refinement of "
+    "the penalised objective ITAE (1 + 10 max(0, overshoot - 5)) "
+    "(`comparison_drone.tune_apc_driver`, about 1.3 s). Below T/2 the driver asks for "
+    "the setpoint itself at the end of the horizon (a^Np <= e^-8), so the lower bound is "
+    "the 'as fast as the box allows' end. "
+    f"Result: tau = {DOCUMENTED_APC_TAUS[0]:.4f} s for x and y (which share the plant and "
+    "the step sizes; step-test ITAE 0.506 against 0.699 at the paper's 0.3 s, overshoot "
+    f"2.4 %) and tau = {DOCUMENTED_APC_TAUS[2]:.3f} s, the lower bound, for z and yaw, "
+    "where the step-test ITAE keeps falling towards tau = 0 but by less than 0.05 %. The "
+    "overshoot bound is not active on any axis. On the flight the tuned `mimo-apc` has "
+    "ITAE 51.62 (x) and 70.59 (y), 1.2 % and 0.6 % below the PD's 52.23 and 70.99, and "
+    "ISE within 0.6 % of the MPC oracle's on x and y; on yaw its ITAE stays 21 % above "
+    "the PD's. `mimo-apc-adaptive` uses the same taus, "
+    "which were tuned on the fixed model. On the flight it overshoots 7.3 % on x and y "
+    "and 18.6 % on yaw, so it breaks the 5 % bound the tuning enforced."
+)
+"""How the driver of :data:`SCENARIO_TUNED` was tuned, markdown (for docs/results.md)."""
 
 
 @dataclass(frozen=True)
@@ -221,21 +295,29 @@ def _mpc_result(r_weight: float, setpoints: np.ndarray) -> ClosedLoopResult:
     return _run(policy, setpoints)
 
 
-def _apc_result(adaptive: bool, setpoints: np.ndarray) -> ClosedLoopResult:
-    if not adaptive:
-        controller, plant, _ = drone_scenario(tau=0.3)
-    else:
-        controller, plant, _ = drone_scenario(tau=0.3, adaptation=ADAPTIVE_SETTINGS)
-        # Same driver, horizon and box, but the 30 %-wrong prior model.
-        controller = type(controller)(
-            wrong_prior(),
-            horizon=controller.horizon,
-            sample_time=controller.sample_time,
-            driver=controller.driver,
-            limits=controller.limits,
-            adaptation=ADAPTIVE_SETTINGS,
-        )
-    return run_closed_loop(controller, plant, setpoints)
+def _apc_controller(taus: float | ArrayLike, adaptive: bool) -> MimoApc:
+    """MIMO-APC of the flight with first-order driver time constant(s) ``taus`` (s).
+
+    ``adaptive=False``: the paper's fixed model (as
+    :func:`~apc_gateway.offline.scenarios.drone_scenario`); ``True``: :func:`wrong_prior`
+    with :data:`ADAPTIVE_SETTINGS`. ``Np = 4`` and the box ``[-1, 1]`` either way.
+    """
+    T = DRONE_SAMPLE_TIME
+    model = wrong_prior() if adaptive else ArxModel(*paper_drone_arx())
+    return MimoApc(
+        model,
+        horizon=APC_HORIZON,
+        sample_time=T,
+        driver=DriverBlock.first_order(taus, T, APC_HORIZON, outputs=4),
+        limits=ActuatorLimits(U_MIN, U_MAX, size=4),
+        adaptation=ADAPTIVE_SETTINGS if adaptive else None,
+    )
+
+
+def _apc_result(
+    adaptive: bool, setpoints: np.ndarray, taus: float | ArrayLike = PAPER_TAU
+) -> ClosedLoopResult:
+    return run_closed_loop(_apc_controller(taus, adaptive), DroneModel(), setpoints)
 
 
 def simulate(
@@ -244,13 +326,34 @@ def simulate(
     *,
     pd_gains: Sequence[PidGains] | None = None,
     mpc_r: float | None = None,
+    taus: float | ArrayLike | None = None,
 ) -> ClosedLoopResult:
-    """Run one controller of :data:`CONTROLLERS` on the drone flight (or ``setpoints``)."""
+    """Run one controller of :data:`CONTROLLERS` on the drone flight (or ``setpoints``).
+
+    Parameters
+    ----------
+    controller : str
+        A name of :data:`CONTROLLERS`.
+    setpoints : ndarray, shape (N, 4), optional
+        Default :func:`drone_setpoints`.
+    pd_gains : sequence of PidGains, optional
+        ``"pd"`` only; default :func:`tune_drone_pd`.
+    mpc_r : float, optional
+        ``"mpc-oracle"`` only; default the best of :func:`tune_mpc_r`.
+    taus : float or array_like, shape (4,), optional
+        ``"mimo-apc"`` and ``"mimo-apc-adaptive"`` only: driver time constant(s) in s;
+        default :data:`PAPER_TAU` on every axis.
+
+    Returns
+    -------
+    ClosedLoopResult
+    """
     sp = drone_setpoints() if setpoints is None else np.asarray(setpoints, dtype=float)
+    tau = PAPER_TAU if taus is None else taus
     if controller == "mimo-apc":
-        return _apc_result(False, sp)
+        return _apc_result(False, sp, tau)
     if controller == "mimo-apc-adaptive":
-        return _apc_result(True, sp)
+        return _apc_result(True, sp, tau)
     if controller == "pd":
         return _pd_result(tune_drone_pd() if pd_gains is None else pd_gains, sp)
     if controller == "mpc-oracle":
@@ -277,6 +380,127 @@ def tune_drone_pd() -> tuple[PidGains, ...]:
             u_min=U_MIN,
             u_max=U_MAX,
         ).gains
+    return (out[0], out[0], out[2], out[3])
+
+
+@dataclass(frozen=True)
+class ApcTauTuning:
+    """Result of tuning one axis' driver time constant (:func:`tune_apc_axis`).
+
+    Attributes
+    ----------
+    tau : float
+        The tuned time constant, s.
+    itae : float
+        Sum of the ITAEs of the axis' step tests (output units s^2).
+    overshoot : float
+        Largest overshoot of those steps, % of the step.
+    evaluations : int
+        Sets of step tests simulated.
+    """
+
+    tau: float
+    itae: float
+    overshoot: float
+    evaluations: int
+
+
+def score_apc_steps(
+    axis: int, tau: float, steps: Sequence[float] | None = None
+) -> tuple[float, float]:
+    """Step tests of the fixed-model MIMO-APC on one axis, the PD's tuning experiment.
+
+    Each step of ``steps`` (default :func:`drone_step_sizes` of ``axis``) is run from rest
+    on a fresh :class:`~plant_emulators.models.DroneModel` for ``DRONE_SEGMENT_S`` (12 s),
+    the other setpoints held at 0, with the paper's model, ``Np = 4``, box ``[-1, 1]``
+    and driver time constant ``tau`` on every axis (the axes are decoupled, so only
+    ``axis``' value matters).
+
+    Returns
+    -------
+    itae : float
+        Sum over the steps of ``T sum t |e|`` of output ``axis`` (t from each step).
+    overshoot : float
+        Largest overshoot over the steps, % of the step (:func:`apc_gateway.control.overshoot`).
+    """
+    T = DRONE_SAMPLE_TIME
+    n = round(DRONE_SEGMENT_S / T)
+    total, worst = 0.0, 0.0
+    for step in drone_step_sizes(axis) if steps is None else steps:
+        sp = np.zeros((n, 4))
+        sp[:, axis] = step
+        res = _apc_result(False, sp, tau)
+        ys = res.y[:, axis]
+        if not np.isfinite(ys).all():
+            return math.inf, math.inf
+        total += float(itae(ys, step, T))
+        worst = max(worst, overshoot(ys, 0.0, float(step)))
+    return total, worst
+
+
+def tune_apc_axis(
+    axis: int,
+    *,
+    bounds: tuple[float, float] = APC_TAU_BOUNDS,
+    overshoot_max: float = OVERSHOOT_MAX,
+    grid: int = 9,
+) -> ApcTauTuning:
+    """Minimum-ITAE driver time constant of one axis subject to ``overshoot <= overshoot_max``.
+
+    The objective, constraint, experiment and grid size of
+    :func:`~apc_gateway.baselines.tune_min_itae` (the PD's), in the one parameter
+    ``log tau``: a ``grid``-point log grid over ``bounds``; the best feasible point is
+    refined by bounded Brent (:func:`scipy.optimize.minimize_scalar`, ``xatol = 1e-4`` in
+    ``log tau``) on the penalised objective ``ITAE (1 + 10 max(0, overshoot -
+    overshoot_max))`` between the grid point's neighbours; the refined point is kept only
+    if it is feasible and better. One parameter, so Brent replaces Nelder-Mead.
+
+    Raises
+    ------
+    ParameterError
+        If no grid point meets the overshoot bound or the bounds are not ``0 < lo < hi``.
+    """
+    if not (0.0 < bounds[0] < bounds[1]):
+        raise ParameterError(f"bounds must satisfy 0 < low < high, got {bounds}")
+    evaluations = 0
+
+    def score(z: float) -> tuple[float, float]:
+        nonlocal evaluations
+        evaluations += 1
+        return score_apc_steps(axis, math.exp(z))
+
+    zs = np.linspace(math.log(bounds[0]), math.log(bounds[1]), grid)
+    scores = [score(float(z)) for z in zs]
+    feasible = [i for i, sc in enumerate(scores) if sc[1] <= overshoot_max]
+    if not feasible:
+        raise ParameterError(f"no grid point meets overshoot <= {overshoot_max} %")
+    i_best = min(feasible, key=lambda i: scores[i][0])
+    best_z, best = float(zs[i_best]), scores[i_best]
+
+    def penalised(z: float) -> float:
+        j, os_ = score(z)
+        return j * (1.0 + 10.0 * max(0.0, os_ - overshoot_max))
+
+    lo, hi = float(zs[max(i_best - 1, 0)]), float(zs[min(i_best + 1, grid - 1)])
+    res = minimize_scalar(penalised, bounds=(lo, hi), method="bounded", options={"xatol": 1e-4})
+    z_opt = float(np.clip(res.x, lo, hi))
+    sc = score(z_opt)
+    if sc[1] <= overshoot_max and sc[0] < best[0]:
+        best_z, best = z_opt, sc
+    return ApcTauTuning(math.exp(best_z), best[0], best[1], evaluations)
+
+
+@lru_cache(maxsize=1)
+def tune_apc_driver() -> tuple[float, float, float, float]:
+    """Tune the first-order driver time constant of every axis (x, y, z, yaw), in s.
+
+    Each axis: :func:`tune_apc_axis` (minimum ITAE of the axis' flight step sizes, 12 s
+    each from rest, overshoot <= 5 %, the paper's fixed model, ``Np = 4``, box
+    ``[-1, 1]``, ``tau`` in :data:`APC_TAU_BOUNDS`), the PD's objective and method
+    (:func:`tune_drone_pd`). x and y share the plant and step sizes, so they share
+    ``tau``. Under a second; the result matches :data:`DOCUMENTED_APC_TAUS`.
+    """
+    out = {axis: tune_apc_axis(axis).tau for axis in (0, 2, 3)}
     return (out[0], out[0], out[2], out[3])
 
 
@@ -318,7 +542,9 @@ def rows_of(result: ClosedLoopResult, controller: str, scenario: str = SCENARIO)
     return rows
 
 
-def run_drone_comparison(seed: int = 0, *, tune: bool = True) -> list[Row]:
+def run_drone_comparison(
+    seed: int = 0, *, tune: bool = True, traces: dict[str, ClosedLoopResult] | None = None
+) -> list[Row]:
     """Run the four controllers on the drone flight and score them.
 
     Parameters
@@ -330,6 +556,8 @@ def run_drone_comparison(seed: int = 0, *, tune: bool = True) -> list[Row]:
         ``True`` (default) retunes the PD (:func:`tune_drone_pd`, about 6 s); ``False``
         uses :data:`DOCUMENTED_PD_GAINS`. The MPC weight is always tuned
         (:func:`tune_mpc_r`).
+    traces : dict, optional
+        If given, filled with ``{controller: ClosedLoopResult}`` of every run.
 
     Returns
     -------
@@ -354,7 +582,45 @@ def run_drone_comparison(seed: int = 0, *, tune: bool = True) -> list[Row]:
     mpc_r = tune_mpc_r()[0]
     rows: list[Row] = []
     for name in CONTROLLERS:
-        rows += rows_of(simulate(name, sp, pd_gains=gains, mpc_r=mpc_r), name)
+        result = simulate(name, sp, pd_gains=gains, mpc_r=mpc_r)
+        if traces is not None:
+            traces[name] = result
+        rows += rows_of(result, name)
+    return rows
+
+
+def run_drone_tuned_driver(
+    seed: int = 0, *, tune: bool = True, traces: dict[str, ClosedLoopResult] | None = None
+) -> list[Row]:
+    """Scenario :data:`SCENARIO_TUNED`: both MIMO-APCs with the tuned driver.
+
+    Parameters
+    ----------
+    seed : int
+        Unused (deterministic scenario); kept for the registry's uniform signature.
+    tune : bool
+        ``True`` (default) retunes the driver (:func:`tune_apc_driver`, about 1 s);
+        ``False`` uses :data:`DOCUMENTED_APC_TAUS`.
+    traces : dict, optional
+        If given, filled with ``{controller: ClosedLoopResult}`` of every run.
+
+    Returns
+    -------
+    list of Row
+        One per controller (:data:`TUNED_CONTROLLERS` order) and output, scenario
+        :data:`SCENARIO_TUNED`. Everything but the driver's time constants is as in
+        :func:`run_drone_comparison` (same flight, plant, box, model, ``Np``;
+        ``"mimo-apc-adaptive"`` keeps :func:`wrong_prior` and :data:`ADAPTIVE_SETTINGS`).
+    """
+    del seed
+    sp = drone_setpoints()
+    taus = tune_apc_driver() if tune else DOCUMENTED_APC_TAUS
+    rows: list[Row] = []
+    for name in TUNED_CONTROLLERS:
+        result = simulate(name, sp, taus=taus)
+        if traces is not None:
+            traces[name] = result
+        rows += rows_of(result, name, SCENARIO_TUNED)
     return rows
 
 

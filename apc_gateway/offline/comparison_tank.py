@@ -82,6 +82,8 @@ from plant_emulators.models.quadtank import (
     time_constants,
 )
 
+from .closed_loop import ClosedLoopResult
+
 __all__ = [
     "CONTROLLERS",
     "Event",
@@ -147,6 +149,28 @@ class ScenarioResult:
     rows: list[dict[str, Any]]
     recovery: list[dict[str, Any]] = field(default_factory=list)
     runtime_s: float = 0.0
+    prediction_error: np.ndarray | None = None
+    reset_times: tuple[float, ...] = ()
+
+    def to_closed_loop(self) -> ClosedLoopResult:
+        """The trajectories as a :class:`ClosedLoopResult` (for the plots)."""
+        N = self.t.shape[0]
+        return ClosedLoopResult(
+            t=self.t,
+            y=self.y,
+            ysp=self.ysp,
+            u=self.u,
+            prediction_error=(
+                np.zeros((N, 2)) if self.prediction_error is None else self.prediction_error
+            ),
+            resets=len(self.reset_times),
+            sample_time=SAMPLE_TIME,
+            output_names=("y1", "y2"),
+            input_names=("v1", "v2"),
+            reset_times=self.reset_times,
+            u_min=np.full(2, U_MIN),
+            u_max=np.full(2, U_MAX),
+        )
 
 
 # ---------------------------------------------------------------- scenarios
@@ -425,6 +449,10 @@ def run_scenario(
         raise ValueError(f"unknown controller {controller!r}")
     ys = np.empty((N, 2))
     us = np.empty((N, 2))
+    adaptive = controller in ("mimo-apc-adaptive", "siso-apc")
+    es = np.zeros((N, 2))
+    resets_seen = 0
+    reset_times: list[float] = []
     u_prev = v0.copy()
     valve_at = dict(valves)
     t0 = time.perf_counter()
@@ -437,11 +465,30 @@ def run_scenario(
         if controller == "pi":  # the PI has no rate limit of its own: the actuator's
             u = np.clip(u, u_prev - RATE_MAX * SAMPLE_TIME, u_prev + RATE_MAX * SAMPLE_TIME)
         us[k] = u
+        if adaptive:
+            if controller == "siso-apc":
+                es[k], resets = ctrl.prediction_error, ctrl.resets
+            else:
+                es[k], resets = ctrl.estimator.last_error, ctrl.diagnostics.resets
+            if resets != resets_seen:
+                resets_seen = resets
+                reset_times.append(k * SAMPLE_TIME)
         u_prev = np.asarray(u, dtype=float)
         y = plant.step(u, SAMPLE_TIME)
     runtime = time.perf_counter() - t0
     t = SAMPLE_TIME * np.arange(N)
-    res = ScenarioResult(sc.name, controller, t, ys, sp, us, [], runtime_s=runtime)
+    res = ScenarioResult(
+        sc.name,
+        controller,
+        t,
+        ys,
+        sp,
+        us,
+        [],
+        runtime_s=runtime,
+        prediction_error=es if adaptive else None,
+        reset_times=tuple(reset_times),
+    )
     res.rows = _score(sc, res)
     res.recovery = _recovery(sc, res, valves)
     return res

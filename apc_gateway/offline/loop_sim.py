@@ -153,6 +153,7 @@ async def simulate_loop(
     r, s = len(plan.outputs), len(plan.inputs)
     y_log, sp_log, u_log, e_log = (np.full((n, k), np.nan) for k in (r, r, s, r))
     resets0 = 0
+    reset_times: list[float] = []
     for k in range(n):
         t = k * T
         while events and events[0].t <= t + 1e-9:
@@ -178,9 +179,10 @@ async def simulate_loop(
         u_log[k] = plc.u
         if loop.controller is not None:
             e_log[k] = loop.controller.estimator.last_error
+            if loop.controller.diagnostics.resets != resets0:
+                resets0 = loop.controller.diagnostics.resets
+                reset_times.append(t)
         plc.advance(T)
-    if loop.controller is not None:
-        resets0 = loop.controller.diagnostics.resets
     result = ClosedLoopResult(
         t=T * np.arange(n),
         y=y_log,
@@ -191,5 +193,8 @@ async def simulate_loop(
         sample_time=T,
         output_names=plan.outputs,
         input_names=plan.inputs,
+        reset_times=tuple(reset_times),
+        u_min=np.array([i.range[0] for i in cfg.inputs], dtype=float),
+        u_max=np.array([i.range[1] for i in cfg.inputs], dtype=float),
     )
     return result, loop

@@ -11,11 +11,12 @@ seeded draws of plant mismatch, sensor noise and a nominal-plant prior on the pa
 tank; MIMO-APC with and without covariance-reset supervision).
 
 Scenarios live in :data:`SCENARIOS`, a registry of ``name -> runner``; a runner takes
-``seed`` and returns a list of :class:`~apc_gateway.offline.comparison_drone.Row`. The
-drone flight and the quadruple-tank scenarios of
-:func:`~apc_gateway.offline.comparison_tank.full_scenarios` are registered, except
-``nmp-johansson-plus`` (:data:`SLOW_TANK_SCENARIOS`: about 160 s, mostly the oracle MPC
-at horizon 134; run it with ``python -m apc_gateway.offline.comparison_tank``).
+``seed`` and a ``traces`` dict (or ``None``) and returns a list of
+:class:`~apc_gateway.offline.comparison_drone.Row`; given a dict, it fills it with
+``controller -> ClosedLoopResult`` for the plots. The drone flight (with the paper's
+driver and with the driver tuned like the PD) and every quadruple-tank scenario of
+:func:`~apc_gateway.offline.comparison_tank.full_scenarios` are registered; the slowest,
+``nmp-johansson-plus``, takes about 160 s (mostly the oracle MPC at horizon 134).
 :func:`render_results_md` turns a result into the markdown of ``docs/results.md``.
 """
 
@@ -26,14 +27,18 @@ import math
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from typing import Any
 
+from .closed_loop import ClosedLoopResult
 from .comparison_drone import (
     DRONE_WAYPOINTS,
     MPC_HORIZON,
+    TUNED_DRIVER_NOTE_MD,
     Row,
     markdown_table,
     run_drone_comparison,
+    run_drone_tuned_driver,
 )
 from .comparison_drone import SCENARIO as DRONE_SCENARIO
+from .comparison_drone import SCENARIO_TUNED as DRONE_TUNED_SCENARIO
 from .comparison_tank import Scenario as TankScenario
 from .comparison_tank import full_scenarios, run_comparison
 from .robustness import run_robustness
@@ -42,18 +47,19 @@ __all__ = [
     "PAPER_TABLE_1",
     "ROBUSTNESS_DRAWS",
     "SCENARIOS",
-    "SLOW_TANK_SCENARIOS",
     "TANK_SCENARIOS",
     "ScenarioRunner",
     "register_scenario",
     "render_results_md",
     "run_quality",
+    "scenario_events",
 ]
 
-ScenarioRunner = Callable[[int], list[Row]]
+Traces = dict[str, ClosedLoopResult]
+ScenarioRunner = Callable[[int, Traces | None], list[Row]]
 
 SCENARIOS: dict[str, ScenarioRunner] = {}
-"""Registered scenarios, ``name -> runner(seed) -> list[Row]``, in registration order."""
+"""Registered scenarios, ``name -> runner(seed, traces) -> list[Row]``, in order."""
 
 
 def register_scenario(name: str, runner: ScenarioRunner) -> None:
@@ -61,10 +67,10 @@ def register_scenario(name: str, runner: ScenarioRunner) -> None:
     SCENARIOS[name] = runner
 
 
-register_scenario(DRONE_SCENARIO, lambda seed: run_drone_comparison(seed))
-
-SLOW_TANK_SCENARIOS = ("nmp-johansson-plus",)
-"""Tank scenarios left out of the benchmark for their run time (about 160 s)."""
+register_scenario(DRONE_SCENARIO, lambda seed, traces: run_drone_comparison(seed, traces=traces))
+register_scenario(
+    DRONE_TUNED_SCENARIO, lambda seed, traces: run_drone_tuned_driver(seed, traces=traces)
+)
 
 ROBUSTNESS_DRAWS = 100
 
@@ -81,16 +87,18 @@ _ROW_KEYS = (
 
 
 def _tank_runner(sc: TankScenario) -> ScenarioRunner:
-    def run(seed: int) -> list[Row]:  # the tank runs are deterministic (noise-free)
+    def run(seed: int, traces: Traces | None) -> list[Row]:
+        del seed  # the tank runs are deterministic (noise-free)
         out = run_comparison([sc])
+        if traces is not None:
+            for (_, controller), res in out["results"].items():
+                traces[controller] = res.to_closed_loop()
         return [Row(**{k: r[k] for k in _ROW_KEYS}) for r in out["rows"]]
 
     return run
 
 
-TANK_SCENARIOS: dict[str, TankScenario] = {
-    sc.name: sc for sc in full_scenarios() if sc.name not in SLOW_TANK_SCENARIOS
-}
+TANK_SCENARIOS: dict[str, TankScenario] = {sc.name: sc for sc in full_scenarios()}
 """The registered quadruple-tank scenarios, ``name -> Scenario``."""
 
 for _sc in TANK_SCENARIOS.values():
@@ -118,11 +126,24 @@ PAPER_TABLE_1: dict[tuple[str, str], tuple[float, float, float]] = {
 """The paper's Table 1 (ISE, IAE, ITAE) as read in DESIGN.md; raw sums, unknown flight."""
 
 
+def scenario_events() -> dict[str, list[tuple[float, str]]]:
+    """Plant changes of the registered scenarios, ``name -> [(t in s, label)]`` (plots)."""
+    out: dict[str, list[tuple[float, str]]] = {}
+    for name, sc in TANK_SCENARIOS.items():
+        out[name] = [
+            (e.t, f"g1 {e.value[0]:g}" if e.value[0] is not None else f"g2 {e.value[1]:g}")
+            for e in sc.events
+            if e.kind == "gamma"
+        ]
+    return out
+
+
 def run_quality(
     scenarios: Iterable[str] | None = None,
     seed: int = 0,
     *,
     robustness_draws: int | None = None,
+    traces: dict[str, Traces] | None = None,
 ) -> dict[str, list[dict[str, Any]]]:
     """Run the benchmark.
 
@@ -137,7 +158,10 @@ def run_quality(
         Draws of the robustness sweep; ``0`` skips it (``"robustness": []``). Default:
         :data:`ROBUSTNESS_DRAWS` for the full benchmark (``scenarios`` not given), ``0``
         when a subset of scenarios is asked for (a quick partial run does not pay for the
-        sweep, about 6 s).
+        sweep).
+    traces : dict, optional
+        Filled with ``scenario -> controller -> ClosedLoopResult`` (for the plots of
+        ``--report``).
 
     Returns
     -------
@@ -156,7 +180,8 @@ def run_quality(
         raise KeyError(f"unknown quality scenario(s) {unknown}; known: {list(SCENARIOS)}")
     rows: list[dict[str, Any]] = []
     for name in names:
-        for row in SCENARIOS[name](seed):
+        runs: Traces | None = None if traces is None else traces.setdefault(name, {})
+        for row in SCENARIOS[name](seed, runs):
             d = row.as_dict()
             rows.append({k: (float(d[k]) if k not in _FIELDS[:3] else d[k]) for k in _FIELDS})
     if robustness_draws is None:
@@ -187,11 +212,16 @@ def render_results_md(result: Mapping[str, Sequence[Mapping[str, Any]]]) -> str:
     scenarios = list(dict.fromkeys(r.scenario for r in rows))
     if DRONE_SCENARIO in scenarios:
         lines += _drone_section([r for r in rows if r.scenario == DRONE_SCENARIO])
+    if DRONE_TUNED_SCENARIO in scenarios:
+        lines += _drone_tuned_section(
+            [r for r in rows if r.scenario == DRONE_TUNED_SCENARIO],
+            [r for r in rows if r.scenario == DRONE_SCENARIO],
+        )
     tank = [s for s in scenarios if s in TANK_SCENARIOS]
     if tank:
         lines += _tank_section(rows, tank)
     for scen in scenarios:
-        if scen != DRONE_SCENARIO and scen not in TANK_SCENARIOS:
+        if scen not in (DRONE_SCENARIO, DRONE_TUNED_SCENARIO) and scen not in TANK_SCENARIOS:
             lines += [
                 f"## Scenario `{scen}`",
                 "",
@@ -224,19 +254,7 @@ def _drone_section(rows: list[Row]) -> list[str]:
         for (axis, ctrl), v in PAPER_TABLE_1.items()
     )
     by = {(r.controller, r.output): r for r in rows}
-    checks = []
-    for axis in ("x", "y"):
-        apc, pd, mpc = (by.get((c, axis)) for c in ("mimo-apc", "pd", "mpc-oracle"))
-        if apc and pd:
-            checks.append(
-                f"- {axis}: MIMO-APC ITAE {100 * (pd.itae - apc.itae) / pd.itae:+.1f} % vs PD "
-                f"(target: at least +39 %, the paper's claim)"
-            )
-        if apc and mpc:
-            checks.append(
-                f"- {axis}: MIMO-APC ISE {100 * (apc.ise - mpc.ise) / mpc.ise:+.1f} % vs the "
-                "MPC oracle (target: within 15 %)"
-            )
+    checks = _target_lines(by, "MIMO-APC (paper's driver)")
     for axis in ("x", "y"):
         pd, mpc = by.get(("pd", axis)), by.get(("mpc-oracle", axis))
         if pd and mpc:
@@ -281,9 +299,9 @@ def _drone_section(rows: list[Row]) -> list[str]:
         "### Controllers and how each was tuned",
         "",
         "- `mimo-apc`: the paper's fixed model, eqs. (43)-(47), Np = 4, first-order driver "
-        "with tau = 0.3 s per axis, no adaptation (`drone_scenario`). Not retuned (measured "
-        "while writing this benchmark: tau = 0.1 s would give x ITAE 51.9, 0.7 % below PD, "
-        "and ISE 2.92).",
+        "with tau = 0.3 s per axis, no adaptation (`drone_scenario`). The paper's setting, "
+        f"not retuned here; `{DRONE_TUNED_SCENARIO}` below tunes tau by the PD's own "
+        "objective and method.",
         "- `mimo-apc-adaptive`: the same controller from a prior model about 30 % wrong "
         "(`wrong_prior`: every B_i x 1.3; per axis the near-unit pole kept and the fast "
         "pole's time constant x 1.3), adaptation on: forgetting 0.995, p0 = 100, dead zone "
@@ -317,6 +335,48 @@ def _drone_section(rows: list[Row]) -> list[str]:
     ]
 
 
+def _target_lines(by: Mapping[tuple[str, str], Row], label: str) -> list[str]:
+    """The drone targets (ITAE vs PD, ISE vs the oracle) on x and y for ``mimo-apc``."""
+    out = []
+    for axis in ("x", "y"):
+        apc, pd, mpc = (by.get((c, axis)) for c in ("mimo-apc", "pd", "mpc-oracle"))
+        if apc and pd:
+            out.append(
+                f"- {axis}: {label} ITAE {100 * (pd.itae - apc.itae) / pd.itae:+.1f} % below PD "
+                f"(target: at least +39 %, the paper's claim: "
+                f"{'met' if pd.itae - apc.itae >= 0.39 * pd.itae else 'missed'})"
+            )
+        if apc and mpc:
+            out.append(
+                f"- {axis}: {label} ISE {100 * (apc.ise - mpc.ise) / mpc.ise:+.1f} % above the "
+                f"MPC oracle (target: within 15 %: "
+                f"{'met' if apc.ise <= 1.15 * mpc.ise else 'missed'})"
+            )
+    return out
+
+
+def _drone_tuned_section(tuned: list[Row], main: list[Row]) -> list[str]:
+    base = [r for r in main if r.controller in ("pd", "mpc-oracle")]
+    by = {(r.controller, r.output): r for r in [*tuned, *base]}
+    return [
+        f"## Scenario `{DRONE_TUNED_SCENARIO}`: MIMO-APC with its driver tuned like the PD",
+        "",
+        "The same flight, plant, model, horizon and box as `drone-waypoints`; only the "
+        "driver's time constant differs. The PD and MPC rows below are those of "
+        "`drone-waypoints` (repeated for the comparison).",
+        "",
+        TUNED_DRIVER_NOTE_MD.strip(),
+        "",
+        markdown_table([*tuned, *base]).rstrip(),
+        "",
+        "Targets with the tuned driver:",
+        "",
+        *_target_lines(by, "tuned MIMO-APC"),
+        "",
+        *_full_table(tuned),
+    ]
+
+
 def _tank_section(rows: list[Row], names: list[str]) -> list[str]:
     out = [
         "## Quadruple tank",
@@ -330,11 +390,6 @@ def _tank_section(rows: list[Row], names: list[str]) -> list[str]:
         "plant, Np = 4 unless its nominal loop is unstable, then the automatic horizon), "
         "`siso-apc` (its diagonal), `pi` (Johansson's P- PI rescaled to the set), "
         "`mpc-oracle` (condensed MPC on the true linearisation, four levels measured).",
-        "",
-        "Left out of this benchmark for run time: "
-        + ", ".join(f"`{n}`" for n in SLOW_TANK_SCENARIOS)
-        + " (Johansson P+, non-minimum phase; about 160 s, mostly the oracle MPC; run "
-        "`python -m apc_gateway.offline.comparison_tank` for it).",
         "",
         "Indices per output over the whole run (ISE, IAE, ITAE with t from 0); overshoot "
         "the largest over that output's steps in % of the step; steady-state error the "

@@ -1,57 +1,50 @@
-"""Markdown report and PNG plot of an offline run (``apc-gateway simulate --report DIR``)."""
+"""Markdown reports with PNG plots of offline runs.
+
+:func:`write_report` is ``apc-gateway simulate CONFIG --scenario NAME --report DIR``: one
+loop file through one scenario. :func:`write_quality_report` is ``apc-gateway bench
+quality --report DIR``: every scenario of the quality benchmark, every controller, the
+tables of ``docs/results.md`` with one plot per scenario.
+"""
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from .closed_loop import ClosedLoopResult
+from .plots import plot_runs
 
-__all__ = ["write_report"]
-
-
-def _plot(path: Path, result: ClosedLoopResult, title: str) -> bool:
-    try:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError:
-        return False
-    fig, axes = plt.subplots(3, 1, sharex=True, figsize=(9, 8))
-    for i, name in enumerate(result.output_names):
-        (line,) = axes[0].plot(result.t, result.y[:, i], label=name)
-        axes[0].plot(result.t, result.ysp[:, i], linestyle="--", color=line.get_color())
-    for j, name in enumerate(result.input_names):
-        axes[1].plot(result.t, result.u[:, j], label=name)
-    axes[2].plot(result.t, np.abs(result.prediction_error).max(axis=1), color="tab:red")
-    axes[0].set_ylabel("outputs (dashed: setpoints)")
-    axes[1].set_ylabel("inputs")
-    axes[2].set_ylabel("max |prediction error|")
-    axes[2].set_xlabel("plant time (s)")
-    axes[0].legend(fontsize=8)
-    axes[1].legend(fontsize=8)
-    axes[0].set_title(title)
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return True
+__all__ = ["write_quality_report", "write_report"]
 
 
-def write_report(directory: Path, summary: Mapping[str, Any], result: ClosedLoopResult) -> Path:
-    """Write ``<scenario>.md`` (and ``<scenario>.png`` with matplotlib); return the .md path."""
+def write_report(
+    directory: Path,
+    summary: Mapping[str, Any],
+    result: ClosedLoopResult,
+    events: Sequence[tuple[float, str]] = (),
+) -> Path:
+    """Write ``<scenario>.md`` (and ``<scenario>.png`` with matplotlib); return the .md path.
+
+    ``events`` are plant changes ``(t in s, label)`` to mark on the plot.
+    """
     directory.mkdir(parents=True, exist_ok=True)
     name = str(summary["scenario"])
     png = directory / f"{name}.png"
-    has_plot = _plot(png, result, f"{summary['config']} - {name}")
+    has_plot = plot_runs(
+        png, f"{summary['config']} - {name}", {str(summary["config"]): result}, events
+    )
     lines = [
         f"# {name}: {summary['config']} on the {summary['plant']}",
         "",
         f"{len(result.t)} cycles of {result.sample_time:g} s; final mode "
-        f"{summary['final_mode']}; covariance resets {summary['covariance_resets']}. ISE, IAE "
+        f"{summary['final_mode']}; covariance resets {summary['covariance_resets']}"
+        + (
+            " (at t = " + ", ".join(f"{t:g}" for t in result.reset_times) + " s)"
+            if result.reset_times
+            else ""
+        )
+        + ". ISE, IAE "
         "and ITAE are T*sum over the whole run; overshoot is the largest over the setpoint "
         "steps, in % of each step.",
         "",
@@ -67,4 +60,54 @@ def write_report(directory: Path, summary: Mapping[str, Any], result: ClosedLoop
         lines += ["", f"![{name}]({png.name})"]
     path = directory / f"{name}.md"
     path.write_text("\n".join(lines) + "\n", encoding="utf-8")
+    return path
+
+
+def write_quality_report(
+    directory: Path,
+    markdown: str,
+    traces: Mapping[str, Mapping[str, ClosedLoopResult]],
+    events: Mapping[str, Sequence[tuple[float, str]]] | None = None,
+) -> Path:
+    """Write ``results.md`` (``markdown`` plus the plots) and ``<scenario>.png`` files.
+
+    Parameters
+    ----------
+    directory : Path
+        Created if missing.
+    markdown : str
+        The rendered tables (:func:`~apc_gateway.offline.quality.render_results_md`).
+    traces : Mapping[str, Mapping[str, ClosedLoopResult]]
+        ``scenario -> controller -> run``, one plot per scenario.
+    events : Mapping[str, sequence of (float, str)], optional
+        ``scenario -> plant changes`` to mark on its plot.
+
+    Returns
+    -------
+    Path
+        The ``results.md`` written.
+    """
+    directory.mkdir(parents=True, exist_ok=True)
+    lines = [markdown.rstrip(), "", "## Plots", ""]
+    plotted = False
+    for scenario, runs in traces.items():
+        if not runs:
+            continue
+        png = directory / f"{scenario}.png"
+        marks = (events or {}).get(scenario, ())
+        if plot_runs(png, f"{scenario}: " + ", ".join(runs), runs, marks):
+            plotted = True
+            lines += [
+                f"### `{scenario}`",
+                "",
+                "Outputs with setpoints, inputs with limits, the adaptive controllers' "
+                "one-step prediction error with covariance resets (red lines).",
+                "",
+                f"![{scenario}]({png.name})",
+                "",
+            ]
+    if not plotted:
+        lines += ["No plots: matplotlib is not installed (`pip install apc-gateway[plot]`).", ""]
+    path = directory / "results.md"
+    path.write_text("\n".join(lines).rstrip() + "\n", encoding="utf-8")
     return path

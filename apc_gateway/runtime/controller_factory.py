@@ -43,6 +43,7 @@ def build_controller(config: LoopConfig, y0: np.ndarray, u0: np.ndarray) -> Mimo
                 else a.reset_threshold
             ),
             reset_holdoff=a.reset_holdoff,
+            reset_skip=a.reset_skip,
             trace_max=a.trace_max,
             dead_zone=a.dead_zone,
         )

@@ -173,6 +173,47 @@ def test_the_sample_that_triggers_a_reset_is_not_fitted():
     np.testing.assert_array_equal(est.theta, [[0.9], [0.5]])
 
 
+def test_samples_whose_regressor_holds_the_outlier_are_not_fitted_either():
+    settings = AdaptationSettings(p0=1000.0, reset_threshold=0.5, reset_skip=2)
+    est = Mrls(np.array([[0.9], [0.5]]), settings)
+    psi = np.array([1.0, 1.0])
+    est.update(psi, np.array([1.4 + 10.0]))  # the outlier: reset, not fitted
+    for _ in range(2):  # the next two (their regressor would carry it): not fitted
+        est.update(np.array([11.4, 1.0]), np.array([3.0]))
+        assert not est.updated
+    np.testing.assert_array_equal(est.theta, [[0.9], [0.5]])
+    est.update(psi, np.array([1.6]))  # then adaptation goes on, with the reset covariance
+    assert est.updated and est.resets == 1 and est.theta[0, 0] != 0.9
+
+
+def test_the_skip_window_survives_a_restore_and_requested_resets_do_not_skip():
+    settings = AdaptationSettings(p0=1000.0, reset_threshold=0.5, reset_skip=3)
+    est = Mrls(np.zeros((2, 1)), settings)
+    psi = np.array([1.0, 0.0])
+    est.update(psi, np.array([5.0]))  # error-triggered reset: 3 samples not fitted
+    est.update(psi, np.array([0.1]))
+    assert est.state()["skip_left"] == 2
+    other = Mrls(np.zeros((2, 1)), settings)
+    other.restore(est.state())
+    for target in (est, other):
+        target.update(psi, np.array([0.1]))
+        target.update(psi, np.array([0.1]))
+        assert not target.updated
+        target.update(psi, np.array([0.1]))
+        assert target.updated
+    fresh = Mrls(np.zeros((2, 1)), settings)
+    fresh.reset_covariance()  # an operator's request: nothing to skip
+    fresh.update(psi, np.array([0.1]))
+    assert fresh.updated
+
+
+def test_reset_skip_must_be_a_non_negative_integer():
+    with pytest.raises(ParameterError, match="reset_skip must be >= 0"):
+        AdaptationSettings(reset_skip=-1)
+    with pytest.raises(ParameterError, match="reset_skip must be an integer"):
+        AdaptationSettings(reset_skip=1.5)  # type: ignore[arg-type]
+
+
 def test_loss_of_definiteness_resets_instead_of_diverging():
     est = Mrls(np.zeros((2, 1)), AdaptationSettings(p0=1.0))
     est._Q[:] = np.array([[1.0, 0.0], [0.0, -1.0]])  # rounding made P indefinite

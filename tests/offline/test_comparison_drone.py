@@ -8,6 +8,13 @@ Measured values at the time of writing (x / y): MIMO-APC ITAE 59.0 / 78.9, PD 52
 71.0, MPC oracle 50.5 / 69.8; MIMO-APC ISE 3.06 / 4.65, MPC oracle 2.90 / 4.46. The
 paper's claim (MIMO-APC ITAE at least 39 % below PD) is NOT met on this flight: MIMO-APC
 is 11-13 % worse than the tuned PD; the bounds assert what is true, with margin.
+
+Scenario ``drone-waypoints-tuned-driver`` (driver tau tuned like the PD; measured at the
+time of writing): taus 0.06802 s (x, y) and 0.033 s (z, yaw, the lower bound); tuning
+about 1.3 s. Tuned MIMO-APC ITAE x / y / z / yaw 51.623 / 70.589 / 38.779 / 24.295,
+overshoot 2.43 / 2.43 / 0.47 / 0 %; tuned adaptive ITAE 51.883 / 70.726 / 39.681 /
+24.283, overshoot 7.31 / 7.31 / 1.01 / 18.64 % (above the 5 % the tuning enforced on
+the fixed model).
 """
 
 from __future__ import annotations
@@ -18,7 +25,7 @@ import math
 import numpy as np
 import pytest
 
-from apc_gateway.control import MimoApc
+from apc_gateway.control import MimoApc, ParameterError
 from apc_gateway.offline import comparison_drone as cd
 from apc_gateway.offline import drone_scenario, quality, run_closed_loop
 from apc_gateway.offline.closed_loop import summarize
@@ -26,8 +33,25 @@ from plant_emulators.models import paper_drone_arx
 
 
 @pytest.fixture(scope="module")
-def rows() -> dict[tuple[str, str], cd.Row]:
-    return {(r.controller, r.output): r for r in cd.run_drone_comparison(tune=False)}
+def main_run() -> tuple[list[cd.Row], dict]:
+    traces: dict = {}
+    return cd.run_drone_comparison(tune=False, traces=traces), traces
+
+
+@pytest.fixture(scope="module")
+def rows(main_run) -> dict[tuple[str, str], cd.Row]:
+    return {(r.controller, r.output): r for r in main_run[0]}
+
+
+@pytest.fixture(scope="module")
+def tuned_run() -> tuple[list[cd.Row], dict]:
+    traces: dict = {}
+    return cd.run_drone_tuned_driver(tune=False, traces=traces), traces
+
+
+@pytest.fixture(scope="module")
+def tuned(tuned_run) -> dict[tuple[str, str], cd.Row]:
+    return {(r.controller, r.output): r for r in tuned_run[0]}
 
 
 @pytest.fixture(scope="module")
@@ -119,7 +143,7 @@ def test_markdown_table_has_table_1_shape(rows) -> None:
 
 
 def test_run_quality_shape_registry_and_render(rows, monkeypatch) -> None:
-    monkeypatch.setitem(quality.SCENARIOS, "fixture", lambda seed: list(rows.values()))
+    monkeypatch.setitem(quality.SCENARIOS, "fixture", lambda seed, traces: list(rows.values()))
     result = quality.run_quality(["fixture"])
     assert set(result) == {"rows", "robustness"}
     assert result["robustness"] == []
@@ -141,3 +165,111 @@ def test_run_quality_shape_registry_and_render(rows, monkeypatch) -> None:
     with pytest.raises(KeyError):
         quality.run_quality(["no-such-scenario"])
     assert "drone-waypoints" in quality.SCENARIOS
+    assert "drone-waypoints-tuned-driver" in quality.SCENARIOS
+
+
+# --- traces -------------------------------------------------------------------------
+
+
+def test_run_drone_comparison_fills_traces_with_the_scored_runs(main_run) -> None:
+    rows_list, traces = main_run
+    assert list(traces) == list(cd.CONTROLLERS)
+    for name, res in traces.items():
+        assert res.y.shape == (728, 4)
+        assert cd.rows_of(res, name) == [r for r in rows_list if r.controller == name]
+
+
+def test_paper_tau_run_is_the_drone_scenario_run(runs) -> None:
+    controller, plant, setpoints = drone_scenario()
+    res = run_closed_loop(controller, plant, setpoints)
+    np.testing.assert_array_equal(runs["mimo-apc"].y, res.y)
+    np.testing.assert_array_equal(runs["mimo-apc"].u, res.u)
+
+
+# --- tuned driver ---------------------------------------------------------------------
+
+# Flight ITAE measured with DOCUMENTED_APC_TAUS (x, y, z, yaw).
+TUNED_ITAE = {
+    "mimo-apc": (51.623, 70.589, 38.779, 24.295),
+    "mimo-apc-adaptive": (51.883, 70.726, 39.681, 24.283),
+}
+ADAPTIVE_OVERSHOOT = (7.31, 7.31, 1.01, 18.64)  # %, above the 5 % bound, as measured
+
+
+def test_documented_taus_meet_the_overshoot_bound_and_beat_the_paper_tau() -> None:
+    lo, hi = cd.APC_TAU_BOUNDS
+    assert lo == pytest.approx(0.033) and hi == 3.0
+    for axis, tau in enumerate(cd.DOCUMENTED_APC_TAUS):
+        assert lo * (1 - 1e-9) <= tau <= hi, axis
+        j, os_ = cd.score_apc_steps(axis, tau)
+        j_paper, _ = cd.score_apc_steps(axis, cd.PAPER_TAU)
+        assert math.isfinite(j) and os_ <= 5.0, axis
+        assert j < 0.9 * j_paper, axis  # measured 28-59 % below
+
+
+def test_documented_x_tau_is_a_local_minimum_of_the_step_itae() -> None:
+    tau = cd.DOCUMENTED_APC_TAUS[0]
+    j = cd.score_apc_steps(0, tau)[0]
+    assert j <= cd.score_apc_steps(0, 1.1 * tau)[0]
+    assert j <= cd.score_apc_steps(0, tau / 1.1)[0]
+
+
+def test_retuning_reproduces_the_documented_taus() -> None:
+    taus = cd.tune_apc_driver()  # about 1.3 s
+    assert taus[0] == taus[1]
+    np.testing.assert_allclose(taus, cd.DOCUMENTED_APC_TAUS, rtol=1e-3)
+
+
+def test_tune_apc_axis_rejects_bad_bounds_and_infeasible_bounds() -> None:
+    with pytest.raises(ParameterError):
+        cd.tune_apc_axis(3, bounds=(0.0, 1.0))
+    with pytest.raises(ParameterError):
+        cd.tune_apc_axis(3, overshoot_max=-1.0)
+
+
+def test_tuned_rows_are_complete_finite_and_in_the_box(tuned_run, tuned) -> None:
+    rows_list, traces = tuned_run
+    assert set(tuned) == {(c, o) for c in cd.TUNED_CONTROLLERS for o in ("x", "y", "z", "yaw")}
+    assert len(rows_list) == 8
+    assert {r.scenario for r in rows_list} == {"drone-waypoints-tuned-driver"}
+    assert cd.TUNED_CONTROLLERS == ("mimo-apc", "mimo-apc-adaptive")
+    for row in rows_list:
+        for v in (row.ise, row.iae, row.itae, row.overshoot_pct, row.steady_state_error):
+            assert math.isfinite(v) and v >= 0.0
+    assert list(traces) == list(cd.TUNED_CONTROLLERS)
+    for res in traces.values():
+        assert res.y.shape == (728, 4) and np.isfinite(res.y).all()
+        assert res.u.min() >= -1.0 - 1e-12 and res.u.max() <= 1.0 + 1e-12
+
+
+def test_tuned_driver_flight_as_measured(tuned) -> None:
+    for ctrl, itaes in TUNED_ITAE.items():
+        for i, axis in enumerate(("x", "y", "z", "yaw")):
+            row = tuned[(ctrl, axis)]
+            assert row.itae <= 1.05 * itaes[i], (ctrl, axis)
+            assert row.steady_state_error < 5e-3, (ctrl, axis)
+            if ctrl == "mimo-apc":
+                assert row.overshoot_pct <= 5.0, axis
+            else:
+                assert row.overshoot_pct <= 1.1 * ADAPTIVE_OVERSHOOT[i] + 0.1, axis
+
+
+def test_tuned_driver_against_pd_oracle_and_paper_tau(tuned, rows) -> None:
+    for axis in ("x", "y"):
+        for ctrl in cd.TUNED_CONTROLLERS:
+            # measured 0.4-1.2 % below PD ITAE and 0.3-0.5 % above the oracle's ISE
+            assert tuned[(ctrl, axis)].itae < rows[("pd", axis)].itae, (ctrl, axis)
+            assert tuned[(ctrl, axis)].ise <= 1.01 * rows[("mpc-oracle", axis)].ise, (ctrl, axis)
+    for axis in ("x", "y", "z", "yaw"):
+        for ctrl in cd.TUNED_CONTROLLERS:
+            assert tuned[(ctrl, axis)].itae < 0.96 * rows[(ctrl, axis)].itae, (ctrl, axis)
+    # yaw: still clearly worse than the PD even at the lower tau bound (measured +21 %)
+    assert tuned[("mimo-apc", "yaw")].itae > rows[("pd", "yaw")].itae
+
+
+def test_tuned_driver_note_states_the_measured_taus() -> None:
+    note = cd.TUNED_DRIVER_NOTE_MD
+    assert not note.lstrip().startswith("#")
+    assert f"tau = {cd.DOCUMENTED_APC_TAUS[0]:.4f} s" in note
+    assert f"tau = {cd.DOCUMENTED_APC_TAUS[2]:.3f} s" in note
+    assert "[0.033, 3] s" in note and "overshoot <= 5 %" in note
