@@ -7,8 +7,9 @@
      "robustness": [{"controller", "supervision", "draws", "success_share", ...}, ...]}
 
 ``"robustness"`` comes from :func:`~apc_gateway.offline.robustness.run_robustness` (100
-seeded draws of plant mismatch, sensor noise and a nominal-plant prior on the paper's
-tank; MIMO-APC with and without covariance-reset supervision).
+seeded draws of plant mismatch, sensor noise and a data-sheet cold-start prior on the
+paper's tank, with the paper's valve change; MIMO-APC with and without covariance-reset
+supervision; then the same draws with a y1 transmitter fault, ``"sensor_fault": true``).
 
 Scenarios live in :data:`SCENARIOS`, a registry of ``name -> runner``; a runner takes
 ``seed`` and a ``traces`` dict (or ``None``) and returns a list of
@@ -22,7 +23,6 @@ driver and with the driver tuned like the PD) and every quadruple-tank scenario 
 
 from __future__ import annotations
 
-import itertools
 import math
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from typing import Any
@@ -41,6 +41,7 @@ from .comparison_drone import SCENARIO as DRONE_SCENARIO
 from .comparison_drone import SCENARIO_TUNED as DRONE_TUNED_SCENARIO
 from .comparison_tank import Scenario as TankScenario
 from .comparison_tank import full_scenarios, run_comparison
+from .robustness import DESCRIPTION_MD as ROBUSTNESS_MD
 from .robustness import run_robustness
 
 __all__ = [
@@ -186,7 +187,14 @@ def run_quality(
             rows.append({k: (float(d[k]) if k not in _FIELDS[:3] else d[k]) for k in _FIELDS})
     if robustness_draws is None:
         robustness_draws = ROBUSTNESS_DRAWS if scenarios is None else 0
-    robustness = run_robustness(robustness_draws, seed) if robustness_draws > 0 else []
+    robustness = (
+        [
+            *run_robustness(robustness_draws, seed),
+            *run_robustness(robustness_draws, seed, sensor_fault=True),
+        ]
+        if robustness_draws > 0
+        else []
+    )
     return {"rows": rows, "robustness": robustness}
 
 
@@ -414,46 +422,36 @@ def _robustness_section(robustness: Sequence[Mapping[str, Any]]) -> list[str]:
     if not robustness:
         return [*out, "Not measured yet (the `robustness` list of the JSON is empty).", ""]
     out += [
-        "Sweep of `apc_gateway.offline.robustness.run_robustness` on the paper's "
-        "quadruple tank (T = 1 s), seeded draws: pump gains k1, k2 and outlet areas a1..a4 "
-        "of the plant each scaled by an independent factor uniform in [0.7, 1.3] (gains "
-        "and time constants); sensor noise std uniform in [0, 0.01] V; cold start from a "
-        "poor prior, the model fitted on the nominal plant (never on the drawn one). Each "
-        "plant starts at rest where its lower levels equal the nominal ones; setpoint "
-        "steps +0.5 V on y1 at 10 s, +0.5 V on y2 at 130 s, both back at 250 s, 360 s. "
-        "MIMO-APC as in the tank comparison (adaptation on, delta form, Np = 4 chosen "
-        "from the prior), with the covariance-reset supervision (threshold 0.15 V) on or "
-        "off, nothing else different.",
+        ROBUSTNESS_MD.strip(),
         "",
-        "Success: finite; over the last 20 % of every step window |e| < 0.1 V (1 % of "
-        "range) on the noise-free outputs, no tank at its rim or lower tank empty, and "
-        "each pump's peak-to-peak below 1 V (no sustained oscillation). Target: at "
-        "least 95 % with supervision.",
-        "",
-        "| controller | supervision | draws | horizon | success share | failed draws | "
-        "median worst tail error (V) | covariance resets |",
-        "|---|---|---|---|---|---|---|---|",
+        "| sweep | supervision | draws | success share | failed draws | covariance resets "
+        "(draws with one) | median worst tail error (V) | step overshoot median / max % | "
+        "draws over 5 % overshoot | median IAE (V s) |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in robustness:
         fails = r.get("failures", [])
-        worst = r.get("worst_error_median", float("nan"))
+        sweep = "with y1 sensor fault" if r.get("sensor_fault") else "mismatch, noise, cold prior"
         out.append(
-            f"| {r['controller']} | {'on' if r.get('supervision') else 'off'} | "
-            f"{r['draws']} | {r.get('horizon', '')} | {100 * r['success_share']:.1f} % | "
-            f"{', '.join(map(str, fails)) if fails else 'none'} | {_fmt(worst, 4)} | "
-            f"{r.get('covariance_resets', '')} |"
+            f"| {sweep} | {'on' if r.get('supervision') else 'off'} | {r['draws']} | "
+            f"{100 * r['success_share']:.1f} % | "
+            f"{', '.join(map(str, fails)) if fails else 'none'} | "
+            f"{r.get('covariance_resets', '')} ({r.get('draws_with_reset', '')}) | "
+            f"{_fmt(r.get('worst_error_median', math.nan), 4)} | "
+            f"{_fmt(r.get('overshoot_median', math.nan), 2)} / "
+            f"{_fmt(r.get('overshoot_max', math.nan), 2)} | "
+            f"{100 * r.get('overshoot_over_5pct_share', math.nan):.0f} % | "
+            f"{_fmt(r.get('iae_median', math.nan), 2)} |"
         )
-    known = {
-        "controller",
-        "supervision",
-        "draws",
-        "horizon",
-        "success_share",
-        "failures",
-        "covariance_resets",
-    }
-    extra = [k for k in dict.fromkeys(itertools.chain.from_iterable(robustness)) if k not in known]
-    extra = [k for k in extra if k != "worst_error_median"]
-    if extra:
-        out += ["", "Other fields: " + ", ".join(f"`{k}`" for k in extra) + "."]
+    horizon = sorted({r["horizon"] for r in robustness if r.get("horizon") is not None})
+    rejected = sorted({r["rejected_draws"] for r in robustness if "rejected_draws" in r})
+    thr = next((r.get("reset_threshold") for r in robustness if r.get("reset_threshold")), None)
+    out += [
+        "",
+        f"Horizon {', '.join(map(str, horizon))}; infeasible draws redrawn: "
+        f"{', '.join(map(str, rejected))}" + (f"; reset threshold {thr} V." if thr else "."),
+    ]
+    reasons = [x for r in robustness for x in r.get("failure_reasons", [])]
+    if reasons:
+        out += ["", "Failures: " + "; ".join(reasons) + "."]
     return [*out, ""]
