@@ -255,7 +255,13 @@ def _cmd_simulate_config(args: argparse.Namespace) -> int:
                 for ev in scenario.sorted_events()
                 if ev.flow_ratios
             ] + [
-                (ev.t, ", ".join(f"{k} {v:+g}" for k, v in ev.output_disturbance.items()))
+                (
+                    ev.t,
+                    ", ".join(
+                        f"{k} {v:+g}" if v else f"{k} offset cleared"
+                        for k, v in ev.output_disturbance.items()
+                    ),
+                )
                 for ev in scenario.sorted_events()
                 if ev.output_disturbance
             ]
@@ -562,15 +568,25 @@ def _cmd_bench_quality(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
         return 2
+    scenarios = list(dict.fromkeys(args.scenario)) if args.scenario else None
+    try:  # fail before the long run, not after it
+        if args.report is not None:
+            args.report.mkdir(parents=True, exist_ok=True)
+        if args.write_results is not None and args.write_results.is_dir():
+            raise IsADirectoryError(f"{args.write_results} is a directory")
+    except OSError as exc:
+        print(f"apc-gateway bench quality: cannot write the report: {exc}", file=sys.stderr)
+        return 2
     traces: dict | None = {} if args.report is not None else None
-    result = run_quality(args.scenario, robustness_draws=args.draws, traces=traces)
-    markdown = render_results_md(result)
+    details: dict = {}
+    result = run_quality(scenarios, robustness_draws=args.draws, traces=traces, details=details)
+    markdown = render_results_md(result, details)
     try:
-        if args.write_results is not None:
-            args.write_results.write_text(markdown, encoding="utf-8")
         if args.report is not None and traces is not None:
             written = write_quality_report(args.report, markdown, traces, scenario_events())
             print(f"report written to {written}", file=sys.stderr)
+        if args.write_results is not None:
+            args.write_results.write_text(markdown, encoding="utf-8")
     except OSError as exc:
         print(f"apc-gateway bench quality: cannot write the report: {exc}", file=sys.stderr)
         return 2

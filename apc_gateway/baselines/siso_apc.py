@@ -57,7 +57,7 @@ class DecentralizedSisoApc:
     @property
     def resets(self) -> int:
         """Covariance resets over all loops."""
-        return sum(c.diagnostics.resets for c in self.loops)
+        return sum(c.estimator.resets for c in self.loops)
 
     def step(self, y: ArrayLike, ysp: ArrayLike) -> np.ndarray:
         """Run every loop once in automatic; return ``u(k)``, shape ``(s,)``."""

@@ -226,8 +226,10 @@ class MimoApc:
             )
             theta0 = np.vstack([theta0, c0])
         if adaptation is not None and adaptation.reset_skip is None:
-            # after an error-triggered reset, the outlier stays in the regressor n samples
-            adaptation = replace(adaptation, reset_skip=n)
+            # After an error-triggered reset the outlier y(s) stays in the regressor for n
+            # samples; in delta form a one-sample spike is in Dy(s) and Dy(s+1), so in
+            # the regressor up to s + n + 1.
+            adaptation = replace(adaptation, reset_skip=n + (offset == "delta"))
         self._settings = adaptation
         # In absolute modes the estimator updates the predictor's model rows in place.
         storage = None if offset == "delta" else self._M.T

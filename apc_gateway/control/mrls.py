@@ -79,12 +79,13 @@ class AdaptationSettings:
     reset_skip : int or None
         Samples after an error-triggered reset that are not fitted either (nor supervised).
         The sample that triggered the reset is never fitted, but it stays in the regressor
-        of the next ``n`` samples (``n`` the output order of the model); fitting those
-        would teach the fresh, large covariance the outlier (measured on the paper's tank
-        with a +0.3 V step on a level sensor, ``tests/offline/test_supervision_outlier.py``:
-        the next setpoint step overshoots 25.6 % with 0, 0.0 % with 2). ``None`` selects
-        ``n`` (:class:`~apc_gateway.control.MimoApc` fills it in; a bare :class:`Mrls`
-        treats ``None`` as 0).
+        of the next ``n`` samples (``n`` the output order of the model; in the increments
+        form a one-sample spike enters two increments, so ``n + 1``); fitting those would
+        teach the fresh, large covariance the outlier (measured on the paper's tank with a
+        +0.3 V step on a level sensor, ``tests/offline/test_supervision_outlier.py``: the
+        next setpoint step overshoots 25.6 % with 0, 0.0 % with 2). ``None`` selects ``n``,
+        ``n + 1`` in the increments form (:class:`~apc_gateway.control.MimoApc` fills it
+        in; a bare :class:`Mrls` treats ``None`` as 0).
     """
 
     forgetting: float = 1.0

@@ -72,15 +72,15 @@ def run_closed_loop(
     u_log = np.empty((N, controller.s))
     e_log = np.empty((N, controller.r))
     y = plant.outputs()
-    resets0 = controller.diagnostics.resets
+    resets0 = controller.estimator.resets
     seen = resets0
     reset_times: list[float] = []
     for k in range(N):
         y_log[k] = y
         u = controller.step(y, setpoints[k])
         e_log[k] = controller.estimator.last_error
-        if controller.diagnostics.resets != seen:
-            seen = controller.diagnostics.resets
+        if controller.estimator.resets != seen:
+            seen = controller.estimator.resets
             reset_times.append(k * T)
         u_log[k] = u
         y = plant.step(u, T)
@@ -90,7 +90,7 @@ def run_closed_loop(
         ysp=np.array(setpoints, dtype=float),
         u=u_log,
         prediction_error=e_log,
-        resets=controller.diagnostics.resets - resets0,
+        resets=controller.estimator.resets - resets0,
         sample_time=T,
         output_names=tuple(plant.output_names),
         input_names=tuple(plant.input_names),

@@ -469,7 +469,7 @@ def run_scenario(
             if controller == "siso-apc":
                 es[k], resets = ctrl.prediction_error, ctrl.resets
             else:
-                es[k], resets = ctrl.estimator.last_error, ctrl.diagnostics.resets
+                es[k], resets = ctrl.estimator.last_error, ctrl.estimator.resets
             if resets != resets_seen:
                 resets_seen = resets
                 reset_times.append(k * SAMPLE_TIME)

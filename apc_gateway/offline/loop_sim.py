@@ -179,8 +179,8 @@ async def simulate_loop(
         u_log[k] = plc.u
         if loop.controller is not None:
             e_log[k] = loop.controller.estimator.last_error
-            if loop.controller.diagnostics.resets != resets0:
-                resets0 = loop.controller.diagnostics.resets
+            if loop.controller.estimator.resets != resets0:
+                resets0 = loop.controller.estimator.resets
                 reset_times.append(t)
         plc.advance(T)
     result = ClosedLoopResult(

@@ -12,9 +12,11 @@ paper's tank, with the paper's valve change; MIMO-APC with and without covarianc
 supervision; then the same draws with a y1 transmitter fault, ``"sensor_fault": true``).
 
 Scenarios live in :data:`SCENARIOS`, a registry of ``name -> runner``; a runner takes
-``seed`` and a ``traces`` dict (or ``None``) and returns a list of
-:class:`~apc_gateway.offline.comparison_drone.Row`; given a dict, it fills it with
-``controller -> ClosedLoopResult`` for the plots. The drone flight (with the paper's
+``seed``, a ``traces`` dict (or ``None``) and a ``details`` dict (or ``None``) and returns
+a list of :class:`~apc_gateway.offline.comparison_drone.Row`; given dicts, it fills
+``traces`` with ``controller -> ClosedLoopResult`` for the plots and ``details`` with what
+the markdown shows beyond the rows (tank: horizon choice, settling times, recovery after
+the valve change). The drone flight (with the paper's
 driver and with the driver tuned like the PD) and every quadruple-tank scenario of
 :func:`~apc_gateway.offline.comparison_tank.full_scenarios` are registered; the slowest,
 ``nmp-johansson-plus``, takes about 160 s (mostly the oracle MPC at horizon 134).
@@ -23,6 +25,7 @@ driver and with the driver tuned like the PD) and every quadruple-tank scenario 
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from typing import Any
@@ -40,7 +43,7 @@ from .comparison_drone import (
 from .comparison_drone import SCENARIO as DRONE_SCENARIO
 from .comparison_drone import SCENARIO_TUNED as DRONE_TUNED_SCENARIO
 from .comparison_tank import Scenario as TankScenario
-from .comparison_tank import full_scenarios, run_comparison
+from .comparison_tank import full_scenarios, oscillation_band, run_comparison
 from .robustness import DESCRIPTION_MD as ROBUSTNESS_MD
 from .robustness import run_robustness
 
@@ -57,10 +60,10 @@ __all__ = [
 ]
 
 Traces = dict[str, ClosedLoopResult]
-ScenarioRunner = Callable[[int, Traces | None], list[Row]]
+ScenarioRunner = Callable[[int, Traces | None, dict[str, Any] | None], list[Row]]
 
 SCENARIOS: dict[str, ScenarioRunner] = {}
-"""Registered scenarios, ``name -> runner(seed, traces) -> list[Row]``, in order."""
+"""Registered scenarios, ``name -> runner(seed, traces, details) -> list[Row]``, in order."""
 
 
 def register_scenario(name: str, runner: ScenarioRunner) -> None:
@@ -68,9 +71,12 @@ def register_scenario(name: str, runner: ScenarioRunner) -> None:
     SCENARIOS[name] = runner
 
 
-register_scenario(DRONE_SCENARIO, lambda seed, traces: run_drone_comparison(seed, traces=traces))
 register_scenario(
-    DRONE_TUNED_SCENARIO, lambda seed, traces: run_drone_tuned_driver(seed, traces=traces)
+    DRONE_SCENARIO, lambda seed, traces, details: run_drone_comparison(seed, traces=traces)
+)
+register_scenario(
+    DRONE_TUNED_SCENARIO,
+    lambda seed, traces, details: run_drone_tuned_driver(seed, traces=traces),
 )
 
 ROBUSTNESS_DRAWS = 100
@@ -88,12 +94,22 @@ _ROW_KEYS = (
 
 
 def _tank_runner(sc: TankScenario) -> ScenarioRunner:
-    def run(seed: int, traces: Traces | None) -> list[Row]:
+    def run(seed: int, traces: Traces | None, details: dict[str, Any] | None) -> list[Row]:
         del seed  # the tank runs are deterministic (noise-free)
         out = run_comparison([sc])
         if traces is not None:
             for (_, controller), res in out["results"].items():
                 traces[controller] = res.to_closed_loop()
+        if details is not None:
+            details["horizon"] = out["horizons"][0]
+            details["recovery"] = out["recovery"]
+            details["settling"] = [
+                {k: r[k] for k in ("controller", "output", "settling_time_s")} for r in out["rows"]
+            ]
+            details["oscillation"] = [
+                {"controller": c, "band_V": oscillation_band(res, sc)}
+                for (_, c), res in out["results"].items()
+            ]
         return [Row(**{k: r[k] for k in _ROW_KEYS}) for r in out["rows"]]
 
     return run
@@ -131,11 +147,7 @@ def scenario_events() -> dict[str, list[tuple[float, str]]]:
     """Plant changes of the registered scenarios, ``name -> [(t in s, label)]`` (plots)."""
     out: dict[str, list[tuple[float, str]]] = {}
     for name, sc in TANK_SCENARIOS.items():
-        out[name] = [
-            (e.t, f"g1 {e.value[0]:g}" if e.value[0] is not None else f"g2 {e.value[1]:g}")
-            for e in sc.events
-            if e.kind == "gamma"
-        ]
+        out[name] = [(e.t, _valve_text(e.value)) for e in sc.events if e.kind == "gamma"]
     return out
 
 
@@ -145,6 +157,7 @@ def run_quality(
     *,
     robustness_draws: int | None = None,
     traces: dict[str, Traces] | None = None,
+    details: dict[str, dict[str, Any]] | None = None,
 ) -> dict[str, list[dict[str, Any]]]:
     """Run the benchmark.
 
@@ -163,6 +176,9 @@ def run_quality(
     traces : dict, optional
         Filled with ``scenario -> controller -> ClosedLoopResult`` (for the plots of
         ``--report``).
+    details : dict, optional
+        Filled with ``scenario -> details`` (module documentation) for
+        :func:`render_results_md`; not part of the JSON result.
 
     Returns
     -------
@@ -182,7 +198,8 @@ def run_quality(
     rows: list[dict[str, Any]] = []
     for name in names:
         runs: Traces | None = None if traces is None else traces.setdefault(name, {})
-        for row in SCENARIOS[name](seed, runs):
+        info = None if details is None else details.setdefault(name, {})
+        for row in SCENARIOS[name](seed, runs, info):
             d = row.as_dict()
             rows.append({k: (float(d[k]) if k not in _FIELDS[:3] else d[k]) for k in _FIELDS})
     if robustness_draws is None:
@@ -206,8 +223,15 @@ def _fmt(v: float, digits: int = 4) -> str:
     return f"{v:.{digits}f}" if math.isfinite(v) else str(v)
 
 
-def render_results_md(result: Mapping[str, Sequence[Mapping[str, Any]]]) -> str:
-    """Render a :func:`run_quality` result as the markdown of ``docs/results.md``."""
+def render_results_md(
+    result: Mapping[str, Sequence[Mapping[str, Any]]],
+    details: Mapping[str, Mapping[str, Any]] | None = None,
+) -> str:
+    """Render a :func:`run_quality` result as the markdown of ``docs/results.md``.
+
+    ``details`` (from ``run_quality(details=...)``) adds the tank scenarios' horizon
+    choice, settling times, recovery after the valve change and targets.
+    """
     rows = _rows_of(result)
     lines = [
         "# Control quality: MIMO-APC against tuned baselines",
@@ -227,7 +251,7 @@ def render_results_md(result: Mapping[str, Sequence[Mapping[str, Any]]]) -> str:
         )
     tank = [s for s in scenarios if s in TANK_SCENARIOS]
     if tank:
-        lines += _tank_section(rows, tank)
+        lines += _tank_section(rows, tank, details or {})
     for scen in scenarios:
         if scen not in (DRONE_SCENARIO, DRONE_TUNED_SCENARIO) and scen not in TANK_SCENARIOS:
             lines += [
@@ -295,6 +319,8 @@ def _drone_section(rows: list[Row]) -> list[str]:
         "",
         "### Table 1 shape (x and y)",
         "",
+        "The vs-PD columns are (PD - controller) / PD in %: positive is better than the PD.",
+        "",
         markdown_table(rows).rstrip(),
         "",
         "Targets:",
@@ -343,6 +369,11 @@ def _drone_section(rows: list[Row]) -> list[str]:
     ]
 
 
+def _pct_vs(value: float, ref: float, better: str, worse: str) -> str:
+    d = 100.0 * (value - ref) / ref
+    return f"{abs(d):.1f} % {worse if d > 0 else better}"
+
+
 def _target_lines(by: Mapping[tuple[str, str], Row], label: str) -> list[str]:
     """The drone targets (ITAE vs PD, ISE vs the oracle) on x and y for ``mimo-apc``."""
     out = []
@@ -350,21 +381,34 @@ def _target_lines(by: Mapping[tuple[str, str], Row], label: str) -> list[str]:
         apc, pd, mpc = (by.get((c, axis)) for c in ("mimo-apc", "pd", "mpc-oracle"))
         if apc and pd:
             out.append(
-                f"- {axis}: {label} ITAE {100 * (pd.itae - apc.itae) / pd.itae:+.1f} % below PD "
-                f"(target: at least +39 %, the paper's claim: "
-                f"{'met' if pd.itae - apc.itae >= 0.39 * pd.itae else 'missed'})"
+                f"- {axis}: {label} ITAE {_pct_vs(apc.itae, pd.itae, 'below', 'above')} the "
+                f"PD's (target: at least 39 % below, the paper's claim: "
+                f"{_verdict(pd.itae - apc.itae >= 0.39 * pd.itae)})"
             )
         if apc and mpc:
             out.append(
-                f"- {axis}: {label} ISE {100 * (apc.ise - mpc.ise) / mpc.ise:+.1f} % above the "
-                f"MPC oracle (target: within 15 %: "
-                f"{'met' if apc.ise <= 1.15 * mpc.ise else 'missed'})"
+                f"- {axis}: {label} ISE {_pct_vs(apc.ise, mpc.ise, 'below', 'above')} the "
+                f"MPC oracle's (target: within 15 %: {_verdict(apc.ise <= 1.15 * mpc.ise)})"
             )
     return out
 
 
 def _drone_tuned_section(tuned: list[Row], main: list[Row]) -> list[str]:
-    base = [r for r in main if r.controller in ("pd", "mpc-oracle")]
+    if not main:
+        return [
+            f"## Scenario `{DRONE_TUNED_SCENARIO}`: MIMO-APC with its driver tuned like the PD",
+            "",
+            TUNED_DRIVER_NOTE_MD.strip(),
+            "",
+            f"The baselines were not run (run `{DRONE_SCENARIO}` too for the comparison).",
+            "",
+            *_full_table(tuned),
+        ]
+    base = [  # the baselines of the main flight, under this scenario's name for the table
+        dataclasses.replace(r, scenario=DRONE_TUNED_SCENARIO)
+        for r in main
+        if r.controller in ("pd", "mpc-oracle")
+    ]
     by = {(r.controller, r.output): r for r in [*tuned, *base]}
     return [
         f"## Scenario `{DRONE_TUNED_SCENARIO}`: MIMO-APC with its driver tuned like the PD",
@@ -374,6 +418,8 @@ def _drone_tuned_section(tuned: list[Row], main: list[Row]) -> list[str]:
         "`drone-waypoints` (repeated for the comparison).",
         "",
         TUNED_DRIVER_NOTE_MD.strip(),
+        "",
+        "The vs-PD columns are (PD - controller) / PD in %: positive is better than the PD.",
         "",
         markdown_table([*tuned, *base]).rstrip(),
         "",
@@ -385,7 +431,9 @@ def _drone_tuned_section(tuned: list[Row], main: list[Row]) -> list[str]:
     ]
 
 
-def _tank_section(rows: list[Row], names: list[str]) -> list[str]:
+def _tank_section(
+    rows: list[Row], names: list[str], details: Mapping[str, Mapping[str, Any]]
+) -> list[str]:
     out = [
         "## Quadruple tank",
         "",
@@ -401,20 +449,122 @@ def _tank_section(rows: list[Row], names: list[str]) -> list[str]:
         "",
         "Indices per output over the whole run (ISE, IAE, ITAE with t from 0); overshoot "
         "the largest over that output's steps in % of the step; steady-state error the "
-        "largest mean |e| over the last 10 % of every window between events.",
+        "largest mean |e| over the last 10 % of every window between events; settling "
+        "time the largest 2 %-of-step settling time over that output's steps.",
         "",
     ]
     for name in names:
         sc = TANK_SCENARIOS[name]
+        info = details.get(name, {})
         phase = "minimum phase" if sc.minimum_phase else "non-minimum phase"
+        sc_rows = [r for r in rows if r.scenario == name]
         out += [
             f"### Scenario `{name}`",
             "",
-            f"Set `{sc.params}`, start g = {sc.gamma}, {phase}, {sc.duration:g} s.",
+            f"Set `{sc.params}`, start g = {sc.gamma}, {phase}, {sc.duration:g} s. Events: "
+            + "; ".join(_event_text(e) for e in sc.events)
+            + ".",
             "",
-            *_full_table(r for r in rows if r.scenario == name),
         ]
+        hz = info.get("horizon")
+        if hz:
+            out += [
+                (
+                    f"Horizon: Np = 4 would leave the nominal loop unstable (spectral radius "
+                    f"{hz['radius_np4']:.3f}); the automatic choice is Np = {hz['horizon']} "
+                    f"(radius {hz['radius']:.3f})."
+                    if hz["automatic"]
+                    else f"Horizon: the paper's Np = 4 (nominal closed-loop spectral radius "
+                    f"{hz['radius']:.3f})."
+                ),
+                "",
+            ]
+        settle = {
+            (d["controller"], d["output"]): d["settling_time_s"] for d in info.get("settling", [])
+        }
+        out += _tank_table(sc_rows, settle)
+        out += _tank_targets(sc, sc_rows, info)
     return out
+
+
+def _valve_text(value: Sequence[float | None]) -> str:
+    return ", ".join(f"g{i + 1} {v:g}" for i, v in enumerate(value) if v is not None)
+
+
+def _event_text(e: Any) -> str:
+    if e.kind == "gamma":
+        return f"valve change to {_valve_text(e.value)} at {e.t:g} s"
+    parts = [f"y{i + 1}sp = {v:.2f} V" for i, v in enumerate(e.value) if v is not None]
+    return f"{', '.join(parts)} at {e.t:g} s"
+
+
+def _tank_table(rows: list[Row], settle: Mapping[tuple[str, str], float]) -> list[str]:
+    out = [
+        "| controller | output | ISE | IAE | ITAE | overshoot % | settling time s | "
+        "steady-state error |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        st = settle.get((r.controller, r.output))
+        out.append(
+            f"| {r.controller} | {r.output} | {_fmt(r.ise)} | {_fmt(r.iae)} | "
+            f"{_fmt(r.itae, 3)} | {_fmt(r.overshoot_pct, 2)} | "
+            f"{'-' if st is None else _fmt(st, 0)} | {r.steady_state_error:.2e} |"
+        )
+    return [*out, ""]
+
+
+def _verdict(ok: bool) -> str:
+    return "met" if ok else "missed"
+
+
+def _tank_targets(sc: TankScenario, rows: list[Row], info: Mapping[str, Any]) -> list[str]:
+    apc = [r for r in rows if r.controller == "mimo-apc-adaptive"]
+    siso = [r for r in rows if r.controller == "siso-apc"]
+    out = []
+    if apc and siso:
+        a, b = sum(r.ise for r in apc), sum(r.ise for r in siso)
+        out.append(
+            f"- Coupling: MIMO-APC total ISE {a:.4f} against the decentralised SISO-APC's "
+            f"{b:.4f} ({100 * (a - b) / b:+.1f} %; target: below: {_verdict(a < b)})."
+        )
+    if apc and sc.minimum_phase:
+        ov = max(r.overshoot_pct for r in apc)
+        sse = max(r.steady_state_error for r in apc)
+        out.append(
+            f"- Overshoot per tank {', '.join(f'{r.output} {r.overshoot_pct:.2f} %' for r in apc)}"
+            f" (target <= 5 %: {_verdict(ov <= 5.0)}); steady-state error at most "
+            f"{sse:.2e} V (target < 0.05 V, 0.5 % of the 10 V range: {_verdict(sse < 0.05)})."
+        )
+    osc = {d["controller"]: d["band_V"] for d in info.get("oscillation", [])}
+    if apc and not sc.minimum_phase and "mimo-apc-adaptive" in osc:
+        band = osc["mimo-apc-adaptive"]
+        sse = max(r.steady_state_error for r in apc)
+        out.append(
+            f"- Non-minimum phase: MIMO-APC steady-state error at most {sse:.2e} V, largest "
+            f"peak-to-peak of the error over the last 30 % of each window {band:.3f} V "
+            f"(target: stable tracking of both levels, no sustained oscillation: "
+            f"{_verdict(sse < 0.05 and band < 0.1)})."
+        )
+    rec = [x for x in info.get("recovery", [])]
+    if rec:
+        out += [
+            "",
+            "Recovery after the valve change (both outputs back within 2 % of their setpoints "
+            "for good; target for the minimum-phase runs: within 3 T1 of tank 1 at the new "
+            "equilibrium):",
+            "",
+            "| controller | valve at s | back within 2 % after s | 3 T1 s | within 3 T1 | "
+            "back within 0.05 V after s | largest deviation V |",
+            "|---|---|---|---|---|---|---|",
+        ]
+        for x in rec:
+            out.append(
+                f"| {x['controller']} | {x['event_t_s']:g} | {_fmt(x['recovery_s'], 0)} | "
+                f"{3 * x['T1_s']:.0f} | {'yes' if x['within_3T1'] else 'no'} | "
+                f"{_fmt(x['recovery_0p05V_s'], 0)} | {x['max_deviation']:.3f} |"
+            )
+    return [*out, ""] if out else []
 
 
 def _robustness_section(robustness: Sequence[Mapping[str, Any]]) -> list[str]:
@@ -426,8 +576,9 @@ def _robustness_section(robustness: Sequence[Mapping[str, Any]]) -> list[str]:
         "",
         "| sweep | supervision | draws | success share | failed draws | covariance resets "
         "(draws with one) | median worst tail error (V) | step overshoot median / max % | "
-        "draws over 5 % overshoot | median IAE (V s) |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "draws over 5 % overshoot | fault-clearing overshoot median / max % of offset | "
+        "median IAE (V s) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in robustness:
         fails = r.get("failures", [])
@@ -441,7 +592,13 @@ def _robustness_section(robustness: Sequence[Mapping[str, Any]]) -> list[str]:
             f"{_fmt(r.get('overshoot_median', math.nan), 2)} / "
             f"{_fmt(r.get('overshoot_max', math.nan), 2)} | "
             f"{100 * r.get('overshoot_over_5pct_share', math.nan):.0f} % | "
-            f"{_fmt(r.get('iae_median', math.nan), 2)} |"
+            + (
+                f"{_fmt(r['fault_clear_overshoot_median'], 2)} / "
+                f"{_fmt(r['fault_clear_overshoot_max'], 2)} | "
+                if r.get("fault_clear_overshoot_median") is not None
+                else "- | "
+            )
+            + f"{_fmt(r.get('iae_median', math.nan), 2)} |"
         )
     horizon = sorted({r["horizon"] for r in robustness if r.get("horizon") is not None})
     rejected = sorted({r["rejected_draws"] for r in robustness if "rejected_draws" in r})

@@ -111,6 +111,7 @@ __all__ = [
     "cold_start_prior",
     "draw_cases",
     "draw_cases_counted",
+    "fault_clear_overshoot",
     "feasible",
     "judge",
     "nominal_prior",
@@ -420,21 +421,37 @@ def judge(
     return not reason, reason or "ok", worst
 
 
-def step_overshoot(y: np.ndarray, ysp: np.ndarray) -> float:
+def step_overshoot(y: np.ndarray, ysp: np.ndarray, cuts: Sequence[int] = ()) -> float:
     """Largest overshoot over the setpoint steps of both outputs, % of each step.
 
     ``y`` (noise-free) and ``ysp`` are ``(N, 2)``; each step is judged over its window, up
-    to the next event.
+    to the next event or the next sample of ``cuts`` (the sensor fault's onset, so that the
+    fault and its clearing are not scored as a setpoint response).
     """
     events = _event_samples()
     worst = 0.0
     for k in events:
-        end = min([e for e in events if e > k] + [y.shape[0]])
+        end = min([e for e in [*events, *cuts] if e > k] + [y.shape[0]])
         for i in range(y.shape[1]):
             a, b = float(ysp[k - 1, i]), float(ysp[k, i])
             if abs(b - a) > 1e-9 and np.isfinite(y[k:end, i]).all():
                 worst = max(worst, float(overshoot(y[k:end, i], a, b)))
     return worst
+
+
+def fault_clear_overshoot(y: np.ndarray, ysp: np.ndarray) -> float:
+    """How far true y1 rises above its setpoint once the sensor fault clears, % of the offset.
+
+    While the fault is active the controller holds the faulty reading on the setpoint, so
+    the true y1 sits ``offset`` below it; this is the overshoot of its way back, over the
+    window from the fault's end to the next event.
+    """
+    f1 = round(SENSOR_FAULT[1] / SAMPLE_TIME)
+    end = min([e for e in _event_samples() if e > f1] + [y.shape[0]])
+    seg = y[f1:end, 0] - ysp[f1:end, 0]
+    if seg.size == 0 or not np.isfinite(seg).all():
+        return float("nan")
+    return max(0.0, 100.0 * float(seg.max()) / SENSOR_FAULT[2])
 
 
 # --------------------------------------------------------------------- run
@@ -514,11 +531,11 @@ def run_case(
             u = np.asarray(ctrl.step(seen, sp[k]), dtype=float)
             us[k] = u
             es[k] = ctrl.estimator.last_error
+            resets += _count_resets(ctrl.drain_events())
             if not np.isfinite(u).all():
                 us[k:], hs[k:] = np.nan, np.nan
                 break
             y = plant.step(u, SAMPLE_TIME)
-            resets += _count_resets(ctrl.drain_events())
     y_true = p.kc * hs[:, :2]
     ok, reason, worst = judge(y_true, sp, us, hs, p.h_max)
     return DrawResult(case, supervision, ok, reason, worst, resets, y_true, sp, us, es)
@@ -570,7 +587,9 @@ def run_robustness(
         (largest ``|y - y_sp|`` in the window after the valve change, V),
         ``"iae_median"`` (``T sum |y - y_sp|`` over the run, both outputs, V s),
         ``"overshoot_median"``, ``"overshoot_max"`` (:func:`step_overshoot`, %) and
-        ``"overshoot_over_5pct_share"``,
+        ``"overshoot_over_5pct_share"``, ``"fault_clear_overshoot_median"`` and
+        ``"fault_clear_overshoot_max"`` (:func:`fault_clear_overshoot`, % of the fault's
+        offset; ``None`` without the fault),
         ``"rejected_draws"`` (infeasible draws redrawn), ``"sensor_fault"`` (the variant)
         and ``"runtime_s"``.
     """
@@ -601,7 +620,9 @@ def run_robustness(
             details.extend(res)
         n_ok = sum(r.success for r in res)
         err = [np.abs(r.y - r.ysp) for r in res]
-        ovs = [step_overshoot(r.y, r.ysp) for r in res]
+        cuts = [round(SENSOR_FAULT[0] / SAMPLE_TIME)] if sensor_fault else []
+        ovs = [step_overshoot(r.y, r.ysp, cuts) for r in res]
+        clear = [fault_clear_overshoot(r.y, r.ysp) for r in res] if sensor_fault else []
         out.append(
             {
                 "controller": CONTROLLER,
@@ -625,6 +646,8 @@ def run_robustness(
                 "overshoot_over_5pct_share": (
                     sum(o > 5.0 for o in ovs) / len(ovs) if ovs else float("nan")
                 ),
+                "fault_clear_overshoot_median": _median(clear) if clear else None,
+                "fault_clear_overshoot_max": float(max(clear)) if clear else None,
                 "rejected_draws": rejected,
                 "sensor_fault": sensor_fault,
                 "runtime_s": runtime,
@@ -692,8 +715,11 @@ def _description() -> str:
             "during the fault the true y1 is held off its setpoint, as any controller "
             "would). Both edges are outliers for the estimator: with supervision the "
             "triggering sample and the next n = 2 (whose regressor holds it) are not "
-            "fitted; without, the estimator fits them. Overshoot is the largest over the "
-            "setpoint steps of both outputs on the true levels, % of each step.",
+            "fitted; without, the estimator fits them. Step overshoot is the largest over the "
+            "setpoint steps of both outputs on the true levels, % of each step, each judged "
+            "up to the next event (the y1 step at 10 s up to the fault's onset); the "
+            "fault-clearing overshoot is how far the true y1 rises above its setpoint on its "
+            "way back after the fault, % of the fault's offset.",
             "Success of a draw, on the noise-free outputs: finite throughout; over the last "
             f"20 % of every window between events |y - y_sp| < {TOLERANCE} V (1 % of range) "
             "on both outputs; no tank at its rim and no lower tank empty in those tails; "

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -62,10 +63,52 @@ def test_plot_runs_writes_a_png_with_every_run(tmp_path, tank_runs) -> None:
     runs = {c: r.to_closed_loop() for c, r in tank_runs.items()}
     path = tmp_path / "tank.png"
     assert plot_runs(path, "tank", runs, [(171.0, "g1 0.6")])
-    data = path.read_bytes()
-    assert data.startswith(PNG_MAGIC) and len(data) > 20_000
+    assert path.read_bytes().startswith(PNG_MAGIC)
     with pytest.raises(ValueError, match="nothing to plot"):
         plot_runs(tmp_path / "empty.png", "empty", {})
+    assert not (tmp_path / "empty.png").exists()
+
+
+def _vlines(ax, color: str) -> list[float]:
+    from matplotlib.colors import to_rgba
+
+    return [
+        float(line.get_xdata()[0])
+        for line in ax.get_lines()
+        if to_rgba(line.get_color()) == to_rgba(color) and len(set(line.get_xdata())) == 1
+    ]
+
+
+def test_figure_shows_limits_events_resets_and_keeps_colours(tank_runs) -> None:
+    import matplotlib.pyplot as plt
+    from matplotlib.colors import to_rgba
+
+    from apc_gateway.offline import plots
+
+    apc = tank_runs["mimo-apc-adaptive"].to_closed_loop()
+    apc = dataclasses.replace(apc, reset_times=(50.0, 120.0))
+    pi = dataclasses.replace(tank_runs["pi"].to_closed_loop(), u_min=None, u_max=None)
+    fig = plots.build_figure("t", {"pi": pi, "apc": apc}, [(171.0, "g1 0.6")])
+    try:
+        axes = np.array(fig.axes).reshape(3, 2)
+        for ax in axes[0]:  # the valve change on every output
+            assert _vlines(ax, plots.EVENT_COLOR) == [171.0]
+        for ax in axes[1]:  # limits from the first run that has them (the APC's)
+            levels = sorted(
+                float(line.get_ydata()[0])
+                for line in ax.get_lines()
+                if to_rgba(line.get_color()) == to_rgba(plots.LIMIT_COLOR)
+            )
+            assert levels == [0.0, 10.0]
+        for ax in axes[2]:  # only the APC has a model; its resets are marked
+            assert len([ln for ln in ax.get_lines() if len(set(ln.get_xdata())) > 1]) == 1
+            assert _vlines(ax, plots.RESET_COLOR) == [50.0, 120.0]
+        # the APC keeps its colour from the output row to the error row
+        out_colour = axes[0, 0].get_lines()[1].get_color()
+        err_colour = next(ln for ln in axes[2, 0].get_lines() if len(set(ln.get_xdata())) > 1)
+        assert to_rgba(out_colour) == to_rgba(err_colour.get_color())
+    finally:
+        plt.close(fig)
 
 
 def test_quality_report_has_the_tables_and_one_plot_per_scenario(tmp_path) -> None:

@@ -4,8 +4,10 @@ The full 100-draw sweep is in ``apc-gateway bench quality``; measured there (see
 infeasible draws redrawn): 100 % success with and without supervision, one covariance
 reset in 100 draws with supervision on (module documentation of
 :mod:`apc_gateway.offline.robustness`). With the y1 transmitter fault in every draw: 100 %
-success both ways, but the largest step overshoot has median 2.4 % (max 5.4 %) with
-supervision and 5.7 % (max 12.8 %, 66 % of draws above 5 %) without.
+success both ways; on the way back after the fault the true y1 overshoots its setpoint by
+a median 3.1 % of the offset (max 6.6 %) with supervision and 9.2 % (max 15.7 %) without;
+the largest setpoint-step overshoot has max 5.7 % (1 % of draws above 5 %) with and
+12.8 % (18 % of draws above 5 %) without.
 """
 
 from __future__ import annotations
@@ -30,6 +32,7 @@ from apc_gateway.offline.robustness import (
     cold_start_prior,
     draw_cases,
     draw_cases_counted,
+    fault_clear_overshoot,
     feasible,
     judge,
     prediction_error_std,
@@ -210,13 +213,15 @@ def test_description_states_the_settings() -> None:
 
 
 def test_sensor_fault_sub_sweep_shows_what_supervision_is_for() -> None:
-    """Measured on 12 draws: overshoot median 2.1 % (max 2.6) on, 5.4 % (max 8.6) off."""
+    """Measured on 12 draws, on / off: fault-clearing overshoot median 2.6 / 9.0 % of the
+    offset (max 3.7 / 14.3); largest step overshoot max 2.6 / 4.9 %."""
     on, off = run_robustness(12, 0, sensor_fault=True)
     assert on["sensor_fault"] and off["sensor_fault"]
     assert on["success_share"] == off["success_share"] == 1.0
     assert on["covariance_resets"] >= 24 and off["covariance_resets"] == 0  # both edges
-    assert on["overshoot_max"] < 4.0 and on["overshoot_over_5pct_share"] == 0.0
-    assert off["overshoot_median"] > 4.0 and off["overshoot_over_5pct_share"] > 0.3
+    assert on["fault_clear_overshoot_max"] < 6.0
+    assert off["fault_clear_overshoot_median"] > 6.0
+    assert on["overshoot_max"] < 4.0 and off["overshoot_max"] > on["overshoot_max"]
 
 
 def test_step_overshoot_is_judged_per_step_window() -> None:
@@ -226,3 +231,11 @@ def test_step_overshoot_is_judged_per_step_window() -> None:
     y = res.y.copy()
     y[140, 1] = res.ysp[140, 1] + 0.1  # a 20 % overshoot of the +0.5 V y2 step at 130 s
     assert step_overshoot(y, res.ysp) == pytest.approx(20.0, rel=1e-9)
+
+
+def test_fault_clear_overshoot_is_relative_to_the_offset() -> None:
+    res = run_case(NOMINAL, supervision=True)
+    assert fault_clear_overshoot(res.y, res.ysp) < 1.0  # no fault in this run
+    y = res.y.copy()
+    y[80, 0] = res.ysp[80, 0] + 0.03  # 10 % of the 0.3 V offset, after the fault cleared
+    assert fault_clear_overshoot(y, res.ysp) == pytest.approx(10.0, rel=1e-9)
