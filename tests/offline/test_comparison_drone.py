@@ -143,7 +143,9 @@ def test_markdown_table_has_table_1_shape(rows) -> None:
 
 
 def test_run_quality_shape_registry_and_render(rows, monkeypatch) -> None:
-    monkeypatch.setitem(quality.SCENARIOS, "fixture", lambda seed, traces, details: list(rows.values()))
+    monkeypatch.setitem(
+        quality.SCENARIOS, "fixture", lambda seed, traces, details: list(rows.values())
+    )
     result = quality.run_quality(["fixture"])
     assert set(result) == {"rows", "robustness"}
     assert result["robustness"] == []

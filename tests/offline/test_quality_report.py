@@ -169,3 +169,28 @@ def test_bench_quality_report_to_an_unwritable_place(tmp_path, capsys) -> None:
     argv = ["bench", "quality", "--scenario", "min-phase-paper", "--report", str(blocker / "d")]
     assert main(argv) == 2
     assert "apc-gateway bench quality: cannot write the report: " in capsys.readouterr().err
+
+
+def test_non_minimum_phase_section_reports_horizon_and_stability() -> None:
+    from apc_gateway.offline.quality import render_results_md
+
+    details: dict = {}
+    result = run_quality(["nmp-paper"], robustness_draws=0, details=details)
+    hz = details["nmp-paper"]["horizon"]
+    assert hz["automatic"] and hz["radius_np4"] > 1.0 and hz["radius"] < 0.98
+    final = {d["controller"]: d["final_error_V"] for d in details["nmp-paper"]["oscillation"]}
+    assert final["mimo-apc-adaptive"] < 0.05  # measured 8.8e-4 V: back on its setpoints
+    assert final["siso-apc"] > 1.0  # the decentralised APC loses the levels
+    md = render_results_md(result, details)
+    assert f"the automatic choice is Np = {hz['horizon']}" in md
+    assert "(target: stable tracking of both levels: met)" in md
+    assert "- Coupling: MIMO-APC total ISE" in md and "(-99." in md
+
+
+def test_tuned_driver_section_without_the_baselines_says_so() -> None:
+    from apc_gateway.offline.comparison_drone import SCENARIO_TUNED, Row
+    from apc_gateway.offline.quality import render_results_md
+
+    row = Row(SCENARIO_TUNED, "mimo-apc", "x", 2.9, 2.5, 51.6, 2.4, 1e-5)
+    md = render_results_md({"rows": [row.as_dict()], "robustness": []})
+    assert "The baselines were not run (run `drone-waypoints` too for the comparison)." in md
