@@ -156,7 +156,7 @@ def _build_parser() -> argparse.ArgumentParser:
         help="plant model (with a loop file: quadtank or drone, default the scenario's; "
         "without: drone, arx or all)",
     )
-    sim.add_argument("--scenario", help="scenario name (scenarios/NAME.toml) or file")
+    sim.add_argument("--scenario", help="shipped scenario name (apc_gateway/scenarios/NAME.toml) or a file")
     sim.add_argument("--report", type=Path, help="write a Markdown report and a PNG plot here")
     sim.add_argument("--json", action="store_true", help="print one JSON object")
 

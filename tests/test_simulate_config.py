@@ -117,3 +117,18 @@ def test_sensor_step_scenario_resets_and_holds_the_measured_level():
     # zone); 30 % when the samples right after a reset were fitted
     step = res.y[260:, 0]
     assert (step.max() - 6.0) / 0.5 < 0.15
+
+
+def test_shipped_scenarios_are_package_data() -> None:
+    """A wheel (container) install must have them: they live inside the package."""
+    import tomllib
+
+    import apc_gateway
+    from apc_gateway.offline.scenario import SCENARIO_DIR
+
+    pkg = Path(apc_gateway.__file__).resolve().parent
+    assert pkg / "scenarios" == SCENARIO_DIR
+    names = sorted(p.stem for p in SCENARIO_DIR.glob("*.toml"))
+    assert names == ["drone-waypoints", "tank-disturbance", "tank-min-phase", "tank-valve-30s"]
+    pyproject = tomllib.loads((ROOT / "pyproject.toml").read_text())
+    assert "scenarios/*.toml" in pyproject["tool"]["setuptools"]["package-data"]["apc_gateway"]

@@ -359,7 +359,13 @@ def _drone_section(rows: list[Row]) -> list[str]:
         "flight (each from rest, 12 s) subject to overshoot <= 5 %, on the same plant and "
         "box (grid 9 x 9 in log kp, log td, then Nelder-Mead). Recomputed on every run "
         "(about 6 s); gains x, y kp 9.107 td 0.2336; z kp 55.53 td 0.0835; yaw kp 4.274 "
-        "td 0.0211.",
+        "td 0.0211. ITAE puts no price on input moves, and the tuned PD's commands ring "
+        "after every step (sign-alternating, decaying over a few seconds on z; see the "
+        "plot): the total variation of its commands over the flight, sum |u(k) - u(k-1)|, "
+        "is 38 / 39 / 62 / 8 on x / y / z / yaw, against 9.5 / 9.9 / 7.1 / 4.1 for "
+        "`mimo-apc` and 27 / 26 / 20 / 16 for the oracle MPC (measured while writing this "
+        "section). A plant engineer would detune it; we kept the objective the issue "
+        "names.",
         f"- `mpc-oracle`: `CondensedMpc` on the true plant coefficients "
         f"(`DRONE_TRANSFER_FUNCTIONS`, no model error), horizon {MPC_HORIZON}, box [-1, 1], "
         "Q = I, R = r I with r the minimum-total-ISE point of a log grid 1e-6 ... 1 "

@@ -22,7 +22,8 @@ A scenario file (TOML) names a plant and lists timed events in plant seconds::
     flow_ratios = { g1 = 0.6 }   # the paper's online valve change
 
 Events may also carry ``output_disturbance = { y1 = 0.3 }`` (a constant offset added to a
-measured output from then on). Shipped scenarios live in ``scenarios/``.
+measured output from then on). Shipped scenarios live in ``apc_gateway/scenarios/``
+(package data).
 """
 
 from __future__ import annotations
@@ -37,7 +38,8 @@ from apc_gateway.config.loader import ConfigError, _describe, _key_path
 
 __all__ = ["Scenario", "ScenarioEvent", "load_scenario", "scenario_path"]
 
-SCENARIO_DIR = Path(__file__).resolve().parents[2] / "scenarios"
+SCENARIO_DIR = Path(__file__).resolve().parents[1] / "scenarios"
+"""The shipped scenarios (package data, so a wheel or container install has them too)."""
 
 
 class _Model(BaseModel):
@@ -71,7 +73,7 @@ class Scenario(_Model):
 
 
 def scenario_path(name_or_path: str) -> Path:
-    """A shipped scenario by name (``scenarios/<name>.toml``) or a file path."""
+    """A shipped scenario by name (``apc_gateway/scenarios/<name>.toml``) or a file path."""
     p = Path(name_or_path)
     if p.suffix == ".toml" or p.exists():
         return p
