@@ -28,11 +28,9 @@ def prior():
     return fit_prior(PARAMS, 800.0)
 
 
-def _run(prior, reset_skip: int | None) -> tuple[MimoApc, float, np.ndarray]:
-    plant = QuadTankModel(PARAMS)
-    y0 = plant.outputs()
-    v0 = np.asarray(PARAMS.v_nominal, dtype=float)
-    ctrl = MimoApc(
+def _controller(prior, reset_skip: int | None, y0: np.ndarray) -> MimoApc:
+    """The tank comparison's MIMO-APC (delta form, Np = 4, tau = 3 s) with ``reset_skip``."""
+    return MimoApc(
         prior,
         horizon=4,
         sample_time=1.0,
@@ -41,8 +39,14 @@ def _run(prior, reset_skip: int | None) -> tuple[MimoApc, float, np.ndarray]:
         adaptation=replace(ADAPTATION, reset_skip=reset_skip),
         offset="delta",
         y0=y0,
-        u0=v0,
+        u0=np.asarray(PARAMS.v_nominal, dtype=float),
     )
+
+
+def _run(prior, reset_skip: int | None) -> tuple[MimoApc, float, np.ndarray]:
+    plant = QuadTankModel(PARAMS)
+    y0 = plant.outputs()
+    ctrl = _controller(prior, reset_skip, y0)
     y = y0.copy()
     ys = np.empty((360, 2))
     for k in range(360):
@@ -72,17 +76,7 @@ def _spike(prior, reset_skip: int | None) -> float:
     """Largest true-level deviation after a one-sample +1 V spike on the y1 sensor."""
     plant = QuadTankModel(PARAMS)
     y0 = plant.outputs()
-    ctrl = MimoApc(
-        prior,
-        horizon=4,
-        sample_time=1.0,
-        driver=DriverBlock.first_order(3.0, 1.0, 4, outputs=2),
-        limits=ActuatorLimits(0.0, 10.0, 1.0, size=2),
-        adaptation=replace(ADAPTATION, reset_skip=reset_skip),
-        offset="delta",
-        y0=y0,
-        u0=np.asarray(PARAMS.v_nominal, dtype=float),
-    )
+    ctrl = _controller(prior, reset_skip, y0)
     y = y0.copy()
     worst = 0.0
     for k in range(200):
