@@ -19,7 +19,7 @@ the markdown shows beyond the rows (tank: horizon choice, settling times, recove
 the valve change). The drone flight (with the paper's
 driver and with the driver tuned like the PD) and every quadruple-tank scenario of
 :func:`~apc_gateway.offline.comparison_tank.full_scenarios` are registered; the slowest,
-``nmp-johansson-plus``, takes about 160 s (mostly the oracle MPC at horizon 134).
+``nmp-johansson-plus``, takes about 160 s (mostly the oracle MPC at horizon 415).
 :func:`render_results_md` turns a result into the markdown of ``docs/results.md``.
 """
 
@@ -462,8 +462,15 @@ def _tank_section(
         "(`full_scenarios`): setpoint steps on both levels, a valve change and a step "
         "back. Controllers: `mimo-apc-adaptive` (prior fitted to a PRBS test on the "
         "plant, Np = 4 unless its nominal loop is unstable, then the automatic horizon), "
-        "`siso-apc` (its diagonal), `pi` (Johansson's P- PI rescaled to the set), "
-        "`mpc-oracle` (condensed MPC on the true linearisation, four levels measured).",
+        "`siso-apc` (the same algorithm with r = s = 1 on the diagonal of the same prior: "
+        "same horizon, driver tau = 3 s, limits and adaptation), `pi` (Johansson's P- PI, "
+        "K = 3.0 / 2.7, Ti = 30 / 40 s, rescaled by the ratio of the diagonal static gains "
+        "and time constants for the other sets; back-calculation anti-windup), "
+        "`mpc-oracle` (condensed MPC on the true linearisation at the start operating "
+        "point, four levels measured, Q = 1 / V^2, R = 0.1 / V^2 on moves, horizon "
+        "ceil(6 T1 / T) samples because shorter ones kept a steady offset on the "
+        "non-minimum-phase tank, same box and move bound, offset-free by a state "
+        "disturbance estimate; its model is not updated at the valve change).",
         "",
         "Indices per output over the whole run (ISE, IAE, ITAE with t from 0); overshoot "
         "the largest over that output's steps in % of the step; steady-state error the "

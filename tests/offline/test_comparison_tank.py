@@ -96,3 +96,50 @@ def test_non_minimum_phase_paper_horizon_four_fails_on_the_plant() -> None:
     res = run_scenario(sc, "mimo-apc-adaptive", prior, horizon=4)
     assert np.max(np.abs(res.y - res.ysp)) > 1.0
     assert np.any((res.u <= 0.0) | (res.u >= 10.0))
+
+
+@pytest.fixture(scope="module")
+def johansson() -> dict:
+    """The full Johansson P- and P+ runs without the oracle MPC (about 1 s; the oracle,
+    at horizons of 375 and 415 samples, is what makes the benchmark's runs slow)."""
+    from apc_gateway.offline.comparison_tank import full_scenarios
+
+    scs = [s for s in full_scenarios() if s.params in ("johansson-minus", "johansson-plus")]
+    return run_comparison(scs, controllers=("mimo-apc-adaptive", "siso-apc", "pi"))
+
+
+def _final_error(out: dict, scenario: str, controller: str) -> float:
+    res = out["results"][(scenario, controller)]
+    n = res.t.shape[0] // 10
+    return float(np.max(np.mean(np.abs(res.y[-n:] - res.ysp[-n:]), axis=0)))
+
+
+def test_johansson_minus_phase_targets(johansson: dict) -> None:
+    """Measured: overshoot 0.28 / 0.03 %, steady-state error <= 2.8e-4 V, the valve change
+    never takes the levels out of the 2 % band, MIMO ISE 0.2 % below the SISO pair's."""
+    rows = _rows(johansson, "min-phase-johansson", "mimo-apc-adaptive")
+    assert max(r["overshoot_pct"] for r in rows) < 1.0
+    assert max(r["steady_state_error"] for r in rows) < 0.005
+    rec = next(
+        x
+        for x in johansson["recovery"]
+        if x["scenario"] == "min-phase-johansson" and x["controller"] == "mimo-apc-adaptive"
+    )
+    assert rec["within_3T1"] and rec["max_deviation"] < 0.05
+    mimo = sum(r["ise"] for r in rows)
+    siso = sum(r["ise"] for r in _rows(johansson, "min-phase-johansson", "siso-apc"))
+    pi = sum(r["ise"] for r in _rows(johansson, "min-phase-johansson", "pi"))
+    assert mimo < 1.01 * siso and mimo < 0.6 * pi
+
+
+def test_johansson_plus_non_minimum_phase_needs_the_automatic_horizon(johansson: dict) -> None:
+    """Measured: Np = 4 radius 1.009, automatic Np = 134 (radius 0.980); MIMO-APC ends
+    1.7e-3 V from its setpoints, the SISO pair and the PI lose the levels (4.9 V)."""
+    hz = next(h for h in johansson["horizons"] if h["scenario"] == "nmp-johansson-plus")
+    assert hz["radius_np4"] > 1.0 and hz["automatic"] and hz["radius"] < 0.99
+    assert _final_error(johansson, "nmp-johansson-plus", "mimo-apc-adaptive") < 0.02
+    for ctl in ("siso-apc", "pi"):
+        assert _final_error(johansson, "nmp-johansson-plus", ctl) > 1.0
+    mimo = sum(r["ise"] for r in _rows(johansson, "nmp-johansson-plus", "mimo-apc-adaptive"))
+    siso = sum(r["ise"] for r in _rows(johansson, "nmp-johansson-plus", "siso-apc"))
+    assert mimo < 0.05 * siso  # measured 177 against 30741
