@@ -10,7 +10,8 @@ import math
 import numpy as np
 from conftest import emulator, gateway, loop_config, plant_time, until
 
-from plant_emulators.models import QUADTANK_PARAMETER_SETS
+from apc_gateway.control import ArxModel
+from plant_emulators.models import QUADTANK_PARAMETER_SETS, QuadTankModel
 from plant_emulators.servers.plant_runner import PlantRunner
 from plant_emulators.servers.plants import make_plant
 
@@ -122,6 +123,26 @@ async def test_out_of_range_and_frozen_sensors_are_bad():
             await until(lambda: "signal:y1" not in gw.loop.faults.active, 3, "y1 recovery")
 
 
+def _one_step_rms(model: ArxModel, params) -> float:
+    """RMS one-step error (V) of an increments model on a noise-free PRBS test of the tank."""
+    plant = QuadTankModel(params)
+    rng = np.random.default_rng(7)
+    N, hold = 600, 5
+    v0 = np.asarray(params.v_nominal, dtype=float)
+    u = v0 + 0.4 * np.repeat(rng.choice([-1.0, 1.0], size=(N // hold, 2)), hold, axis=0)
+    y = np.empty((N + 1, 2))
+    y[0] = plant.outputs()
+    for k in range(N):
+        y[k + 1] = plant.step(u[k], 1.0)
+    dy, du = np.diff(y, axis=0), np.diff(np.vstack([v0, u]), axis=0)  # dy[k] = y(k+1) - y(k)
+    n, m = model.n, model.m
+    err = [
+        dy[k] - model.predict_one(dy[k - n : k][::-1], du[k - m + 1 : k + 1][::-1])
+        for k in range(max(n, m), N)
+    ]
+    return float(np.sqrt(np.mean(np.square(err))))
+
+
 async def test_warm_start_predicts_better_than_a_cold_start(tmp_path, caplog):
     warm_dir, cold_dir = tmp_path / "warm", tmp_path / "cold"
     warm_dir.mkdir()
@@ -167,9 +188,20 @@ async def test_warm_start_predicts_better_than_a_cold_start(tmp_path, caplog):
     warm, warm_err = await run(warm_dir, test_steps, 30)
     cold, cold_err = await run(cold_dir, test_steps, 30)
     assert warm.loop.status.warm_started and not cold.loop.status.warm_started
-    n = min(len(warm_err), len(cold_err), 40)  # the first cycles in AUTO
-    w, c = float(np.mean(warm_err[:n])), float(np.mean(cold_err[:n]))
-    assert w < c, (w, c)  # typically about half (0.0024-0.0036 vs 0.0052-0.0066 V)
+    assert warm.loop.controller.estimator.updates > learn.loop.controller.estimator.updates
+    assert cold.loop.controller.estimator.updates < learn.loop.controller.estimator.updates
+    # What warm starting buys, measured without the real-time sampling jitter of the live
+    # runs (at speed 40 it shows as 0.003-0.005 V of one-step error during transients, as
+    # large as the model difference: comparing the live errors failed 1 run in 5): the
+    # model the loop saved predicts this plant better than the prior it started from.
+    prior = ArxModel(
+        np.asarray(learn.loop.config.controller.prior.A),
+        np.asarray(learn.loop.config.controller.prior.B),
+    )
+    learnt, base = _one_step_rms(learn.loop.controller.model, params), _one_step_rms(prior, params)
+    assert learnt < 0.5 * base, (learnt, base)  # measured 0.0026-0.0040 against 0.0105 V
+    n = min(len(warm_err), len(cold_err), 40)  # the first cycles in AUTO, for the record
+    assert np.isfinite(warm_err[:n]).all() and np.isfinite(cold_err[:n]).all()
 
     # a truncated state file is ignored with one clear warning, and the loop runs cold
     state = warm_dir / "quadtank.json"
