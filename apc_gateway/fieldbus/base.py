@@ -9,6 +9,7 @@ not with a usable value).
 
 from __future__ import annotations
 
+import asyncio
 import enum
 import logging
 import math
@@ -27,6 +28,7 @@ __all__ = [
     "Reading",
     "SignalValue",
     "WriteRefusedError",
+    "cancel_requested",
     "round_half_away",
 ]
 
@@ -195,6 +197,25 @@ class LinkBackoff:
             self.fault_since = None
             self.fault_kind = ""
             self._log.info("%s: communication restored after %.3f s", self.label, down)
+
+
+def cancel_requested() -> bool:
+    """Whether the running task has a pending cancellation request (a genuine cancel).
+
+    A library can raise :class:`asyncio.CancelledError` (or a subclass of it, such as
+    asyncua 2.1's ``wait_for2.CancelledWithResultError`` when a reply races a timeout)
+    although nobody asked the calling task to stop; Python 3.11's ``asyncio.timeout``
+    turns only the exact class into :class:`TimeoutError`. An adapter lets a cancellation
+    through only when this returns True (``Task.cancelling() > 0``) and translates any
+    other into a :class:`FieldbusError`.
+
+    Returns
+    -------
+    bool
+        False outside a task.
+    """
+    task = asyncio.current_task()
+    return task is not None and task.cancelling() > 0
 
 
 def round_half_away(x: float) -> int:

@@ -54,7 +54,7 @@ import logging
 import math
 import time
 from collections import deque
-from collections.abc import Awaitable, Callable, Mapping, Sequence
+from collections.abc import Awaitable, Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, Literal, cast
 
@@ -72,6 +72,7 @@ from .base import (
     Reading,
     SignalValue,
     WriteRefusedError,
+    cancel_requested,
     round_half_away,
 )
 
@@ -288,6 +289,9 @@ class ModbusStats:
         The latest communication fault or exception response ("" if none yet).
     rtt_last_s : float
         Round trip of the latest answered request (s; NaN before the first).
+    stray_cancellations : int
+        Cancellations raised inside pymodbus although the calling task was not
+        cancelled, translated into :class:`~apc_gateway.fieldbus.base.FieldbusError`.
     """
 
     requests: int = 0
@@ -297,6 +301,7 @@ class ModbusStats:
     exception_responses: int = 0
     last_error: str = ""
     rtt_last_s: float = math.nan
+    stray_cancellations: int = 0
 
 
 @dataclass(frozen=True)
@@ -513,10 +518,11 @@ class ModbusAdapter:
             The server refused, could not be reached or did not accept in time; the
             backoff schedule of :meth:`read` / :meth:`write` starts from now.
         """
-        async with self._lock:
-            self._closed = False
-            if not self.connected:
-                await self._open()
+        with self._edge("connect"):
+            async with self._lock:
+                self._closed = False
+                if not self.connected:
+                    await self._open()
 
     async def read(self) -> Reading:
         """Read every read point (one request per block).
@@ -535,6 +541,10 @@ class ModbusAdapter:
         FieldbusError
             The connection was lost or the device answered incoherently.
         """
+        with self._edge("read"):
+            return await self._read()
+
+    async def _read(self) -> Reading:
         async with self._lock:
             await self._ensure_link()
             started = self._clock()
@@ -591,6 +601,10 @@ class ModbusAdapter:
         """
         if not commands:
             return
+        with self._edge("write"):
+            await self._write(commands)
+
+    async def _write(self, commands: Mapping[str, float]) -> None:
         groups = self._plan_writes(commands)
         async with self._lock:
             await self._ensure_link()
@@ -675,9 +689,12 @@ class ModbusAdapter:
                     ok = await client.connect()
             except TimeoutError:
                 reason = f"no connection within {s.timeout_s:g} s"
-            except asyncio.CancelledError:
-                self._discard_client()
-                raise
+            except asyncio.CancelledError as exc:
+                if cancel_requested():
+                    self._discard_client()
+                    raise
+                self.stats.stray_cancellations += 1
+                reason = f"connect failed: stray cancellation inside pymodbus ({exc!r})"
             except Exception as exc:
                 reason = f"connect failed: {exc}"
         if not (ok and client is not None and client.connected and not self._link_lost):
@@ -734,6 +751,29 @@ class ModbusAdapter:
         self._link.recovered()
 
     # ------------------------------------------------------------------ requests
+    @contextlib.contextmanager
+    def _edge(self, what: str) -> Iterator[None]:
+        """Translate whatever escapes ``what`` into the FieldbusError tree.
+
+        A genuine cancellation of the calling task passes; a stray one and any exception
+        that is not ours become a :class:`FieldbusError` and the connection is reset.
+        """
+        try:
+            yield
+        except (FieldbusError, InvalidCommandError):
+            raise
+        except asyncio.CancelledError as exc:
+            if cancel_requested():
+                raise
+            self.stats.stray_cancellations += 1
+            reason = f"{what} failed: stray cancellation ({type(exc).__name__})"
+            self._drop(reason)
+            raise FieldbusError(f"Modbus {self._where}: {reason}") from None
+        except Exception as exc:
+            reason = f"{what} failed: {exc!r}"
+            self._drop(reason)
+            raise FieldbusError(f"Modbus {self._where}: {reason}") from exc
+
     async def _execute(self, method: str, *args: Any, **kwargs: Any) -> Any:
         """Send one request and return its response PDU (possibly an exception response).
 
@@ -770,11 +810,18 @@ class ModbusAdapter:
             raise FieldbusTimeout(
                 f"Modbus {self._where}: no reply to {what} within {timeout_s:g} s"
             ) from None
-        except asyncio.CancelledError:
-            # the caller gave up: the reply may still come, so this link is unusable
-            self._discard_client()
-            self._link.allow_now()
-            raise
+        except asyncio.CancelledError as exc:
+            if cancel_requested():
+                # the caller gave up: the reply may still come, so this link is unusable
+                self._discard_client()
+                self._link.allow_now()
+                raise
+            self.stats.stray_cancellations += 1
+            self._drop(f"{what} failed: stray cancellation inside pymodbus")
+            raise FieldbusError(
+                f"Modbus {self._where}: {what} failed: stray cancellation inside pymodbus "
+                f"({type(exc).__name__})"
+            ) from None
         except Exception as exc:  # pymodbus exceptions and anything else it may raise
             self._drop(f"{what} failed: {exc}")
             raise FieldbusError(f"Modbus {self._where}: {what} failed: {exc}") from exc

@@ -36,7 +36,12 @@ Timeouts and reconnection
     :meth:`write` wait for it at most ``timeout_s`` (then raise NotConnectedError and
     let it finish in the background, bounded by ``connect_timeout_s``) and raise
     :class:`~apc_gateway.fieldbus.base.NotConnectedError` at once inside the backoff
-    interval, so a dead server never stalls the loop.
+    interval, so a dead server never stalls the loop. Nothing but the
+    :class:`~apc_gateway.fieldbus.base.FieldbusError` tree leaves the adapter: a
+    cancellation asyncua raises although the calling task was not cancelled (its
+    ``wait_for2`` raises ``CancelledWithResultError`` when a reply races our timeout,
+    which Python 3.11's ``asyncio.timeout`` does not convert) is a timeout; only a
+    genuine cancellation (``Task.cancelling() > 0``) passes.
 Security
     Endpoints are listed first (GetEndpoints on an unsecured channel, as every OPC UA
     client does) and the one matching ``policy``/``mode`` is chosen; there is never a
@@ -64,7 +69,7 @@ import math
 import re
 import time
 import urllib.parse
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -101,6 +106,7 @@ from .base import (
     Reading,
     SignalValue,
     WriteRefusedError,
+    cancel_requested,
     round_half_away,
 )
 
@@ -313,6 +319,11 @@ class OpcUaStats:
         'operator'"`` or ``"None, anonymous"``.
     namespace_index : int or None
         Index of ``plant.namespace_uri`` on the server at the last connect.
+    stray_cancellations : int
+        Cancellations raised by asyncua although the calling task was not cancelled
+        (e.g. ``CancelledWithResultError`` when a reply races the timeout), translated
+        into :class:`~apc_gateway.fieldbus.base.FieldbusTimeout` /
+        :class:`~apc_gateway.fieldbus.base.FieldbusError`.
     """
 
     requests: int = 0
@@ -324,6 +335,7 @@ class OpcUaStats:
     last_error: str = ""
     security: str = ""
     namespace_index: int | None = None
+    stray_cancellations: int = 0
 
 
 @dataclass(frozen=True)
@@ -523,9 +535,10 @@ class OpcUaAdapter:
         self._closed = False
         if self.connected:
             return
-        task = self._connect_task or self._start_attempt()
-        await asyncio.wait({task})
-        self._take_attempt(task)
+        with self._edge("connect"):
+            task = self._connect_task or self._start_attempt()
+            await asyncio.wait({task})
+            self._take_attempt(task)
 
     async def read(self) -> Reading:
         """Read every read signal in one Read service call.
@@ -546,6 +559,10 @@ class OpcUaAdapter:
         FieldbusError
             The connection was lost or the answer was incoherent.
         """
+        with self._edge("read"):
+            return await self._read()
+
+    async def _read(self) -> Reading:
         async with self._lock:
             session = await self._ensure_session()
             started = self._clock()
@@ -586,6 +603,10 @@ class OpcUaAdapter:
         """
         if not commands:
             return
+        with self._edge("write"):
+            await self._write(commands)
+
+    async def _write(self, commands: Mapping[str, float]) -> None:
         checked: dict[str, float] = {}
         for name, value in commands.items():
             if name not in self._writes:
@@ -643,8 +664,7 @@ class OpcUaAdapter:
         task, self._connect_task = self._connect_task, None
         if task is not None and not task.done():
             task.cancel()
-            with contextlib.suppress(asyncio.CancelledError, Exception):
-                await task
+            await asyncio.wait({task})  # never raises the attempt's outcome
         session, self._session = self._session, None
         if session is not None:
             await self._dispose(session.client)
@@ -712,6 +732,12 @@ class OpcUaAdapter:
         except TimeoutError:
             reason = f"no session within {self._connect_timeout:g} s"
             err = FieldbusTimeout(f"OPC UA {self._where}: {reason}")
+        except asyncio.CancelledError as exc:
+            if cancel_requested():  # close() cancelled the attempt
+                raise
+            self.stats.stray_cancellations += 1
+            reason = f"connect failed: stray cancellation inside asyncua ({type(exc).__name__})"
+            err = FieldbusError(f"OPC UA {self._where}: {reason}")
         except Exception as exc:  # defensive: nothing may escape untranslated
             reason = f"connect failed: {exc!r}"
             err = FieldbusError(f"OPC UA {self._where}: {reason}")
@@ -728,6 +754,10 @@ class OpcUaAdapter:
             await self._dispose(session.client)
             return NotConnectedError(f"OPC UA {self._where}: adapter closed")
         self._session = session
+        if self._connect_task is asyncio.current_task():
+            # consumed by installing the session: a later call must not take this
+            # finished attempt for the outcome of a new one (the session may be gone)
+            self._connect_task = None
         if self._ever_connected:
             self.stats.reconnects += 1
             _log.debug("OPC UA %s: connected again (%s)", self._where, self.stats.security)
@@ -1152,6 +1182,10 @@ class OpcUaAdapter:
             if client.uaclient.state is UaClientState.CONNECTED:
                 async with asyncio.timeout(self._timeout):
                     await client.disconnect()
+        except asyncio.CancelledError as exc:
+            if cancel_requested():
+                raise
+            _log.debug("OPC UA %s: stray cancellation while closing: %r", self._where, exc)
         except Exception as exc:  # never let cleanup raise (TimeoutError included)
             _log.debug("OPC UA %s: error while closing: %r", self._where, exc)
         finally:
@@ -1195,22 +1229,63 @@ class OpcUaAdapter:
             _log.info("OPC UA %s: %s Good again", self._where, ", ".join(ended))
 
     # ------------------------------------------------------------------ requests
+    @contextlib.contextmanager
+    def _edge(self, what: str) -> Iterator[None]:
+        """Translate whatever escapes ``what`` into the FieldbusError tree.
+
+        A genuine cancellation of the calling task passes; a stray one (raised by asyncua
+        although nobody cancelled us) and any exception that is not ours become a
+        :class:`FieldbusError`, and the session is given up (its state is unknown).
+        """
+        try:
+            yield
+        except (FieldbusError, InvalidCommandError):
+            raise
+        except asyncio.CancelledError as exc:
+            if cancel_requested():
+                raise
+            self.stats.stray_cancellations += 1
+            reason = f"{what} failed: stray cancellation inside asyncua ({type(exc).__name__})"
+            self._drop(reason)
+            raise FieldbusError(f"OPC UA {self._where}: {reason}") from None
+        except Exception as exc:
+            reason = f"{what} failed: {exc!r}"
+            self._drop(reason)
+            raise FieldbusError(f"OPC UA {self._where}: {reason}") from exc
+
+    def _timed_out(self, what: str) -> FieldbusError:
+        """Book a call that was not answered within ``timeout_s``; the error to raise."""
+        if self._closed:
+            return NotConnectedError(f"OPC UA {self._where}: adapter closed")
+        self.stats.timeouts += 1
+        reason = f"no answer to {what} within {self._timeout:g} s"
+        self._drop(reason)
+        return FieldbusTimeout(f"OPC UA {self._where}: {reason}")
+
     async def _call(self, what: str, session: _Session, params: Any) -> Any:
         """One Read or Write service call; list of results, or a _WholeRefusal."""
         uaclient = session.client.uaclient
         call = uaclient.read if what == "read" else uaclient.write
         self.stats.requests += 1
         t0 = time.perf_counter()
+        deadline = asyncio.timeout(self._timeout)
         try:
-            async with asyncio.timeout(self._timeout):
+            async with deadline:
                 results = await call(params)
         except TimeoutError:
-            if self._closed:
-                raise NotConnectedError(f"OPC UA {self._where}: adapter closed") from None
-            self.stats.timeouts += 1
-            reason = f"no answer to {what} within {self._timeout:g} s"
+            raise self._timed_out(what) from None
+        except asyncio.CancelledError as exc:
+            if cancel_requested():
+                raise
+            # asyncua's wait_for2 raises CancelledWithResultError when the reply and our
+            # timeout land in the same event-loop iteration; asyncio.timeout (3.11) only
+            # converts the exact CancelledError class, so it arrives here
+            self.stats.stray_cancellations += 1
+            if deadline.expired():
+                raise self._timed_out(what) from None
+            reason = f"{what} failed: stray cancellation inside asyncua ({type(exc).__name__})"
             self._drop(reason)
-            raise FieldbusTimeout(f"OPC UA {self._where}: {reason}") from None
+            raise FieldbusError(f"OPC UA {self._where}: {reason}") from None
         except ua.UaStatusCodeError as exc:
             name = status_name(exc.code)
             if name in _SESSION_LOST:
@@ -1219,8 +1294,6 @@ class OpcUaAdapter:
                 raise FieldbusError(f"OPC UA {self._where}: {reason}") from None
             self.stats.rtt_last_s = time.perf_counter() - t0
             return _WholeRefusal(name)
-        except asyncio.CancelledError:
-            raise
         except Exception as exc:  # ConnectionError, UaError, anything asyncua may raise
             if self._closed:
                 raise NotConnectedError(f"OPC UA {self._where}: adapter closed") from None

@@ -543,6 +543,12 @@ async def test_connect_attempt_that_outlasts_the_timeout_goes_on_in_the_backgrou
         await asyncio.sleep(0.01)
     assert (await adapter.read()).values["y1"].quality is Quality.GOOD
     assert adapter.stats.connect_failures == 0
+    # the finished background attempt is not taken again once that session is lost:
+    # the next call reconnects (it used to say "adapter closed", issue 10)
+    emu.drop_connections()
+    await asyncio.sleep(0.05)
+    assert (await adapter.read()).values["y1"].quality is Quality.GOOD
+    assert adapter.stats.reconnects == 1
 
 
 # -------------------------------------------------------------------------- security
