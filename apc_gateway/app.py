@@ -12,6 +12,7 @@ import asyncio
 import contextlib
 import logging
 import signal
+import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -61,11 +62,17 @@ def _locations(cfg: LoopConfig, kind: str) -> dict[str, Any]:
     return where
 
 
-def build_adapter(cfg: LoopConfig, base_dir: Path = Path()) -> FieldbusAdapter:
+def build_adapter(
+    cfg: LoopConfig,
+    base_dir: Path = Path(),
+    *,
+    clock: Callable[[], float] = time.monotonic,
+) -> FieldbusAdapter:
     """The fieldbus adapter of a loop file (reads and writes of its signal plan).
 
     ``base_dir`` resolves relative paths in the file (certificates, secret files): the
-    loop file's directory.
+    loop file's directory. ``clock`` (monotonic, s) stamps the readings and times the
+    reconnection backoff: give the loop's clock when the loop runs on an injected one.
     """
     plan = SignalPlan.from_config(cfg)
     if cfg.plant.protocol == "modbus":
@@ -74,7 +81,7 @@ def build_adapter(cfg: LoopConfig, base_dir: Path = Path()) -> FieldbusAdapter:
         where = _locations(cfg, "modbus")
         reads = [ModbusPoint(name, where[name]) for name in plan.reads]
         writes = [ModbusPoint(name, where[name]) for name in plan.writes]
-        return ModbusAdapter(ModbusSettings.from_config(cfg.plant), reads, writes)
+        return ModbusAdapter(ModbusSettings.from_config(cfg.plant), reads, writes, clock=clock)
     if cfg.plant.protocol == "opcua":
         from apc_gateway.fieldbus.opcua import OpcUaAdapter, OpcUaPoint
 
@@ -84,6 +91,7 @@ def build_adapter(cfg: LoopConfig, base_dir: Path = Path()) -> FieldbusAdapter:
             [OpcUaPoint(name, nodes[name]) for name in plan.reads],
             [OpcUaPoint(name, nodes[name]) for name in plan.writes],
             base_dir=base_dir,
+            clock=clock,
         )
     raise ValueError(f"{cfg.name}: unsupported protocol {cfg.plant.protocol!r}")
 
