@@ -27,7 +27,21 @@ Timeouts and transaction ids
     connection with a new client, so a late reply can never be taken as the answer of
     a later request. (pymodbus 3.16's own server stamps a reply delayed in its
     datastore with the transaction id of the *latest* request on the connection, so
-    the client's transaction id check alone does not catch it.)
+    the client's transaction id check alone does not catch it.) Only a genuine
+    cancellation of the calling task (``Task.cancelling() > 0``) leaves the adapter as
+    a cancellation; any other exception becomes a ``FieldbusError``.
+Reply framing
+    Every received byte is checked before pymodbus parses it (its ``trace_packet``
+    hook): protocol id 0, an MBAP length of 2..254, the transaction id and unit id of
+    the request in flight, its function code (or the exception code of it), a byte
+    count that matches both the data and the quantity asked for, the echo of a write,
+    no bytes beyond the reply and none while nothing is asked. A reply that fails is a
+    protocol error at once (:class:`~apc_gateway.fieldbus.base.FieldbusError`, the
+    connection is reset), not a timeout later; pymodbus never sees it, so it neither
+    logs hex dumps nor raises inside its protocol callback (which asyncio would log
+    with a traceback). Stale replies (an earlier transaction id) count as protocol
+    errors: after a timeout the adapter reconnects, so a conforming device never sends
+    one.
 Reconnection
     pymodbus' automatic reconnection is disabled (``reconnect_delay=0``) and its
     retries too (``retries=0``). ``connect()`` makes one attempt; ``read()`` and
@@ -52,6 +66,7 @@ import contextlib
 import itertools
 import logging
 import math
+import struct
 import time
 from collections import deque
 from collections.abc import Awaitable, Callable, Iterator, Mapping, Sequence
@@ -59,6 +74,7 @@ from dataclasses import dataclass
 from typing import Any, Literal, cast
 
 from pymodbus.client import AsyncModbusTcpClient
+from pymodbus.pdu import ModbusPDU
 
 from apc_gateway.config.models import ModbusPlant, Register
 
@@ -292,6 +308,8 @@ class ModbusStats:
     stray_cancellations : int
         Cancellations raised inside pymodbus although the calling task was not
         cancelled, translated into :class:`~apc_gateway.fieldbus.base.FieldbusError`.
+    protocol_errors : int
+        Replies refused by the framing check (see the module docstring).
     """
 
     requests: int = 0
@@ -302,6 +320,7 @@ class ModbusStats:
     last_error: str = ""
     rtt_last_s: float = math.nan
     stray_cancellations: int = 0
+    protocol_errors: int = 0
 
 
 @dataclass(frozen=True)
@@ -428,6 +447,73 @@ def _sub_block(table: Table, members: list[_Member]) -> _Block:
     )
 
 
+@dataclass(frozen=True)
+class _Expected:
+    """The request in flight, as the reply must match it."""
+
+    tid: int
+    unit: int
+    fc: int
+    address: int
+    count: int
+
+
+_MBAP = struct.Struct(">HHHB")
+_MAX_MBAP_LENGTH = 254  # unit id + a PDU of at most 253 bytes
+
+
+def _screen_reply(data: bytes, expected: _Expected | None) -> str | None:
+    """Why ``data`` (the receive buffer) cannot be the reply to ``expected``, or None.
+
+    None also for a reply that is still incomplete but plausible so far.
+    """
+    if not data:
+        return None
+    if expected is None:
+        return f"{len(data)} bytes from the device while no request was pending"
+    if len(data) >= 4 and data[2:4] != b"\0\0":
+        return f"reply with protocol id {int.from_bytes(data[2:4], 'big')}, not 0 (Modbus)"
+    if len(data) < _MBAP.size:
+        return None
+    tid, _, length, unit = _MBAP.unpack_from(data)
+    if not 2 <= length <= _MAX_MBAP_LENGTH:
+        return f"reply with MBAP length {length} (2..{_MAX_MBAP_LENGTH})"
+    if tid != expected.tid:
+        return (
+            f"reply with transaction id {tid}, expected {expected.tid} (a stale or foreign reply)"
+        )
+    if unit != expected.unit:
+        return f"reply from unit id {unit}, expected {expected.unit}"
+    pdu = data[_MBAP.size : _MBAP.size + length - 1]
+    fc = pdu[0] if pdu else None
+    if fc is not None and fc not in (expected.fc, expected.fc | 0x80):
+        return f"reply with function code {fc}, expected {expected.fc}"
+    if len(data) < 6 + length:
+        return None  # the rest is on its way
+    if len(data) > 6 + length:
+        return f"{len(data) - 6 - length} bytes after the reply"
+    if fc == expected.fc | 0x80:
+        return None if len(pdu) == 2 else f"exception reply of {len(pdu)} bytes, expected 2"
+    if expected.fc in (1, 2, 3, 4):
+        want = (expected.count + 7) // 8 if expected.fc in (1, 2) else 2 * expected.count
+        got = len(pdu) - 2
+        if len(pdu) < 2 or pdu[1] != got:
+            count = pdu[1] if len(pdu) >= 2 else None
+            return f"reply byte count {count} but {got} data bytes follow"
+        if got != want:
+            return f"reply with {got} data bytes, expected {want} for {expected.count} values"
+        return None
+    if len(pdu) != 5:
+        return f"write reply of {len(pdu)} bytes, expected 5"
+    address, quantity = struct.unpack_from(">HH", pdu, 1)
+    if address != expected.address or (expected.fc in (15, 16) and quantity != expected.count):
+        return (
+            f"write reply echoes address {address} quantity {quantity}, "
+            f"expected {expected.address} / {expected.count}"
+        )
+    return None
+
+
 class ModbusAdapter:
     """Modbus TCP client of one PLC, implementing the ``FieldbusAdapter`` protocol.
 
@@ -480,6 +566,8 @@ class ModbusAdapter:
         self._generation = 0
         self._link_lost = False
         self._inflight: asyncio.Timeout | None = None
+        self._expected: _Expected | None = None
+        self._protocol_error = ""
         self._closed = False
         self._ever_connected = False
         self._link = LinkBackoff(
@@ -648,7 +736,7 @@ class ModbusAdapter:
         if self.connected:
             return
         if self._client is not None:  # the peer closed the connection while idle
-            self._drop("connection closed by the device")
+            self._drop(self._protocol_error or "connection closed by the device")
         wait = self._link.wait()
         if wait > 0:
             raise NotConnectedError(
@@ -666,6 +754,17 @@ class ModbusAdapter:
         def on_link(up: bool) -> None:
             self._on_link(generation, up)
 
+        def on_pdu(sending: bool, pdu: ModbusPDU) -> ModbusPDU:
+            if sending and generation == self._generation:
+                count = pdu.count or len(pdu.registers) or len(pdu.bits)
+                self._expected = _Expected(
+                    pdu.transaction_id, pdu.dev_id, pdu.function_code, pdu.address, count
+                )
+            return pdu
+
+        def on_packet(sending: bool, data: bytes) -> bytes:
+            return data if sending else self._screen(generation, data)
+
         reason = "connection refused or host unreachable"
         ok = False
         try:
@@ -678,6 +777,8 @@ class ModbusAdapter:
                 reconnect_delay=0,  # no pymodbus reconnect task: we reconnect ourselves
                 reconnect_delay_max=0,
                 trace_connect=on_link,
+                trace_pdu=on_pdu,
+                trace_packet=on_packet,
             )
         except Exception as exc:  # a library exception must not escape untranslated
             client = None
@@ -716,6 +817,23 @@ class ModbusAdapter:
         self._link_lost = True
         self._abort_inflight()
 
+    def _screen(self, generation: int, data: bytes) -> bytes:
+        """Called by pymodbus with the receive buffer: pass it on, or refuse the reply."""
+        if generation != self._generation:
+            return b""  # a discarded client: nothing of it may be taken
+        inflight = self._inflight
+        if inflight is not None and inflight.expired():
+            return b""  # too late: the request timed out (the connection is being reset)
+        problem = _screen_reply(data, self._expected)
+        if problem is None:
+            return data
+        if not self._protocol_error:
+            self.stats.protocol_errors += 1
+            self._protocol_error = problem
+        self._link_lost = True  # the connection is unusable from now on
+        self._abort_inflight()
+        return b""  # pymodbus parses nothing of it (and logs nothing)
+
     def _abort_inflight(self) -> None:
         cm = self._inflight
         if cm is not None and not cm.expired():
@@ -728,6 +846,8 @@ class ModbusAdapter:
         self._generation += 1
         client, self._client = self._client, None
         self._link_lost = False
+        self._expected = None
+        self._protocol_error = ""
         if client is not None:
             try:
                 client.close()
@@ -800,6 +920,10 @@ class ModbusAdapter:
         except TimeoutError:
             if self._closed:
                 raise NotConnectedError(f"Modbus {self._where}: adapter closed") from None
+            if self._protocol_error:
+                reason = f"{what}: {self._protocol_error}"
+                self._drop(reason)
+                raise FieldbusError(f"Modbus {self._where}: {reason}") from None
             if self._link_lost:
                 self._drop(f"connection lost during {what}")
                 raise FieldbusError(
@@ -826,6 +950,7 @@ class ModbusAdapter:
             self._drop(f"{what} failed: {exc}")
             raise FieldbusError(f"Modbus {self._where}: {what} failed: {exc}") from exc
         self.stats.rtt_last_s = time.perf_counter() - t0
+        self._expected = None  # from now on, any byte from the device is unsolicited
         if response is None:  # not expected with no_response_expected=False
             self._drop(f"no response object for {what}")
             raise FieldbusError(f"Modbus {self._where}: no response to {what}")

@@ -498,9 +498,11 @@ async def test_malformed_reply_resets_the_connection(plc, make) -> None:
     plc.mangle_reply = lambda pdu: ReadHoldingRegistersResponse(
         registers=[1], dev_id=pdu.dev_id, transaction_id=pdu.transaction_id
     )
-    with pytest.raises(FieldbusError, match="1 values in the answer, expected 2") as info:
+    # refused by the framing check before pymodbus parses it
+    with pytest.raises(FieldbusError, match="reply with 2 data bytes, expected 4") as info:
         await adapter.read()
     assert_ours(info.value)
+    assert adapter.stats.protocol_errors == 1
     assert (await adapter.read()).values["x"].value == 3.0  # on a new connection
     assert plc.connections == 2
 
