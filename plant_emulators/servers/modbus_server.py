@@ -22,6 +22,18 @@ place or answer with an exception code, which is all a PLC needs:
 - A request for another unit id than the configured one is answered by a catch-all
   device with GATEWAY_TARGET_DEVICE_FAILED_TO_RESPOND (0x0B), as a Modbus gateway does.
 
+Function codes: the data function codes above (1, 2, 3, 4, 5, 6, 15, 16, 22, 23),
+diagnostics (8) sub-function 0 only (Return Query Data: the echo a PLC answers) and
+43 / 14 (Read Device Identification). Everything else, e.g. the other diagnostic
+sub-functions (counters, restart, *force listen only*), 7, 11, 12, 17, 20, 21, 24, other
+MEI types or a function code of 0x80 and up, is answered ILLEGAL_FUNCTION (exception 01)
+in the server's ``trace_pdu`` hook before pymodbus executes it (pymodbus' own diagnostic
+handler raised ``KeyError`` for unknown sub-functions: a logged traceback and exception
+04 per request). A request that cannot be decoded (a quantity out of range, a short or
+inconsistent frame) gets ILLEGAL_DATA_VALUE (03) with its own function code. (One case
+is left to pymodbus: a request whose function code is above 0x80 and that has no data
+byte is answered ``0x80 01`` with a warning.)
+
 Communication faults: ``exception:CODE`` and ``delay:MS`` act in the hook; ``silence``
 drops the decoded request in the server's ``trace_pdu`` hook so that no reply is sent
 while the TCP connection stays open; ``drop`` closes every client connection.
@@ -31,11 +43,13 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import struct
 from typing import Any, cast
 
 from pymodbus.client.mixin import ModbusClientMixin
 from pymodbus.constants import ExcCodes
-from pymodbus.pdu import ModbusPDU
+from pymodbus.exceptions import ModbusException
+from pymodbus.pdu import DecodePDU, ExceptionResponse, ModbusPDU
 from pymodbus.pdu.device import ModbusDeviceIdentification
 from pymodbus.server import ModbusTcpServer
 from pymodbus.simulator import DataType as SimType
@@ -59,6 +73,11 @@ _FC_TABLE = {
     22: Table.HOLDING_REGISTER,
     23: Table.HOLDING_REGISTER,
     4: Table.INPUT_REGISTER,
+}
+#: Function codes answered besides the data function codes, with their sub-functions.
+_OTHER_FUNCTIONS: dict[int, frozenset[int]] = {
+    8: frozenset({0}),  # diagnostics: Return Query Data (echo)
+    0x2B: frozenset({0x0E}),  # encapsulated interface: Read Device Identification
 }
 _DATATYPE = {
     DataType.FLOAT32: ModbusClientMixin.DATATYPE.FLOAT32,
@@ -88,6 +107,95 @@ def decode_signal(sig: Signal, registers: list[int]) -> float | int:
     )
 
 
+class _Refusal(ModbusPDU):
+    """Stands in for a request the emulator does not execute: answers one exception.
+
+    Put in place of the decoded request by the server's ``trace_pdu`` hook; pymodbus'
+    request handler calls `datastore_update` and sends what it returns.
+    """
+
+    def __init__(self, request: ModbusPDU, code: int, device_id: int) -> None:
+        super().__init__(transaction_id=request.transaction_id, dev_id=request.dev_id)
+        self.function_code = request.function_code & 0x7F
+        self._code = code
+        self._device_id = device_id
+
+    def encode(self) -> bytes:
+        """Never sent (a stand-in on the receive side)."""
+        return b""
+
+    def decode(self, data: bytes) -> None:
+        """Never decoded (a stand-in on the receive side)."""
+
+    async def datastore_update(self, context: Any, device_id: int) -> ModbusPDU:
+        """The exception response (GATEWAY_NO_RESPONSE for another unit id)."""
+        code = self._code if device_id == self._device_id else int(ExcCodes.GATEWAY_NO_RESPONSE)
+        return ExceptionResponse(self.function_code, code, device_id, self.transaction_id)
+
+
+class _AnyRequest(ModbusPDU):
+    """A request with a function code pymodbus has no class for: decoded, then refused.
+
+    Without it pymodbus answers such a request with function code 0x80 (not ``fc | 0x80``)
+    and logs a warning per request.
+    """
+
+    def encode(self) -> bytes:
+        """Never sent."""
+        return b""
+
+    def decode(self, data: bytes) -> None:
+        """Accept any payload (the request is refused whole)."""
+
+
+_DECODE_ERRORS = (ModbusException, ValueError, IndexError, struct.error)
+
+
+def _tolerant(cls: type[ModbusPDU]) -> type[ModbusPDU]:
+    """``cls`` whose ``decode`` marks a malformed request instead of raising."""
+
+    def decode(self: ModbusPDU, data: bytes) -> None:
+        try:
+            cls.decode(self, data)
+            # pymodbus decodes diagnostics and MEI requests again with the class of their
+            # sub-function (a class-wide table): try that one here, where it may fail
+            sub = DecodePDU.pdu_sub_table.get(self.function_code, {}).get(self.sub_function_code)
+            if sub is not None:
+                sub[0]().decode(data)
+        except _DECODE_ERRORS as exc:
+            self.malformed = str(exc) or type(exc).__name__  # type: ignore[attr-defined]
+            self.sub_function_code = -1  # no second decoding
+
+    return type(f"_Tolerant{cls.__name__}", (cls,), {"decode": decode, "malformed": ""})
+
+
+def _request_classes() -> list[type[ModbusPDU]]:
+    """The server's request decoders: pymodbus' own made tolerant, and one per unknown code.
+
+    Without them pymodbus answers a request it cannot decode (an unknown function code,
+    a quantity out of range, a short frame) with function code 0x80 instead of
+    ``fc | 0x80`` and logs a warning per request.
+    """
+    decoder = DecodePDU(True)
+    known = {fc: pair[0] for fc, pair in decoder.pdu_table.items()}
+    classes = [_tolerant(cls) for cls in known.values()]
+    classes += [
+        type(f"_UnknownFunction{fc}", (_AnyRequest,), {"function_code": fc})
+        for fc in range(0, 0x81)  # 0 and 0x80 are no function codes: refused too
+        if fc not in known
+    ]
+    return classes
+
+
+def implemented(pdu: ModbusPDU) -> bool:
+    """Whether the emulator executes this request (see the module docstring)."""
+    fc = pdu.function_code
+    if fc in _FC_TABLE:
+        return True
+    subs = _OTHER_FUNCTIONS.get(fc)
+    return subs is not None and getattr(pdu, "sub_function_code", -1) in subs
+
+
 class ModbusPlantServer:
     """Serve a `PlantRunner` over Modbus TCP.
 
@@ -113,6 +221,8 @@ class ModbusPlantServer:
         self._tables = {t: sm.by_table(t) for t in Table}
         self._silence_logged = False
         self._server: ModbusTcpServer | None = None
+        self.refused_functions = 0
+        """Requests answered ILLEGAL_FUNCTION because the emulator does not implement them."""
 
     # ------------------------------------------------------------------ devices
     def _devices(self) -> list[SimDevice]:
@@ -225,12 +335,30 @@ class ModbusPlantServer:
     def _trace_pdu(self, sending: bool, pdu: ModbusPDU) -> ModbusPDU | None:
         if sending:
             return pdu
-        if self.runner.comm_faults().silent:
+        comm = self.runner.comm_faults()
+        if comm.silent:
             if not self._silence_logged:
                 _log.info("silence fault: Modbus requests dropped without reply")
                 self._silence_logged = True
             return None  # the request handler then neither executes nor answers it
         self._silence_logged = False
+        malformed = getattr(pdu, "malformed", "")
+        if malformed:
+            self.refused_functions += 1
+            _log.debug(
+                "malformed request fc=%d (%s): ILLEGAL_DATA_VALUE", pdu.function_code, malformed
+            )
+            return _Refusal(pdu, int(ExcCodes.ILLEGAL_VALUE), self.device_id)
+        if not implemented(pdu):
+            self.refused_functions += 1
+            _log.debug(
+                "function code %d sub-function %s not implemented: ILLEGAL_FUNCTION",
+                pdu.function_code,
+                getattr(pdu, "sub_function_code", None),
+            )
+            return _Refusal(pdu, int(ExcCodes.ILLEGAL_FUNCTION), self.device_id)
+        if comm.exception_code is not None and pdu.function_code not in _FC_TABLE:
+            return _Refusal(pdu, comm.exception_code, self.device_id)  # like the data codes
         return pdu
 
     # --------------------------------------------------------------- lifecycle
@@ -264,6 +392,7 @@ class ModbusPlantServer:
             address=(self.host, self.port),
             identity=identity,
             trace_pdu=self._trace_pdu,  # type: ignore[arg-type]
+            custom_pdu=_request_classes(),
         )
         try:
             await self._server.serve_forever(background=True)

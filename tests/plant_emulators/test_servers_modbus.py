@@ -3,7 +3,10 @@
 from __future__ import annotations
 
 import asyncio
+import logging
 import math
+import random
+import struct
 import time
 from collections.abc import AsyncIterator
 
@@ -220,7 +223,10 @@ async def test_fault_nan_and_freeze(tank, wait_until) -> None:
     await wait_until(h2_moved)
     assert await plc.read("y2") == frozen
     emu.clear("all")
-    assert await plc.read("y1") == pytest.approx(0.5 * await plc.read("h1"), rel=1e-5)
+    # y1 and h1 in one request: two requests may straddle a plant step (5 ms at speed 20)
+    rr = await client.read_input_registers(4, count=10, device_id=1)
+    y1, h1 = decode(plc.sm["y1"], rr.registers[0:2]), decode(plc.sm["h1"], rr.registers[8:10])
+    assert y1 == pytest.approx(0.5 * h1, rel=1e-5)
     assert await plc.read("y2") != frozen
 
 
@@ -304,3 +310,105 @@ async def test_configured_device_id() -> None:
             client.close()
     with pytest.raises(ValueError, match=r"1\.\.247"):
         PlantEmulator(runner, modbus=("127.0.0.1", 0), device_id=0)
+
+
+# ------------------------------------------------- functions the emulator does not implement
+class RawClient:
+    """Modbus TCP frames by hand (struct), to send what no library would."""
+
+    def __init__(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        self.reader, self.writer, self.tid = reader, writer, 0
+
+    async def ask(self, pdu: bytes, unit: int = 1) -> bytes:
+        """Send one request PDU; return the reply PDU (function code first)."""
+        self.tid = (self.tid + 1) % 65536
+        self.writer.write(struct.pack(">HHHB", self.tid, 0, len(pdu) + 1, unit) + pdu)
+        await self.writer.drain()
+        tid, pid, length, reply_unit = struct.unpack(
+            ">HHHB", await asyncio.wait_for(self.reader.readexactly(7), 1.0)
+        )
+        assert (tid, pid, reply_unit) == (self.tid, 0, unit)
+        return await asyncio.wait_for(self.reader.readexactly(length - 1), 1.0)
+
+
+@pytest_asyncio.fixture
+async def raw(tank) -> AsyncIterator[RawClient]:
+    emu, _ = tank
+    reader, writer = await asyncio.open_connection(*emu.modbus_address)
+    try:
+        yield RawClient(reader, writer)
+    finally:
+        writer.close()
+
+
+NOT_IMPLEMENTED = [
+    *(bytes([8]) + struct.pack(">HH", sub, 0) for sub in (1, 2, 3, 4, 5, 10, 20, 21, 99, 0xFFFF)),
+    *(bytes([fc, 0, 0, 0, 1]) for fc in (7, 11, 12, 17, 20, 21, 24, 0x41, 0x5A, 0x7F)),
+    bytes([0x2B, 0x0D, 0, 0]),  # MEI type 13 (CANopen)
+]
+
+
+@pytest.mark.parametrize("pdu", NOT_IMPLEMENTED, ids=lambda p: p[:3].hex())
+async def test_what_is_not_implemented_is_illegal_function_without_traceback(
+    tank, raw, pdu, caplog
+) -> None:
+    emu, _ = tank
+    with caplog.at_level(logging.DEBUG):
+        reply = await raw.ask(pdu)
+    assert reply == bytes([pdu[0] | 0x80, 1])  # exception 01 with the request's code
+    assert not [r for r in caplog.records if r.levelno >= logging.WARNING or r.exc_info]
+    assert emu.modbus.refused_functions == 1
+    assert (await raw.ask(bytes([4, 0, 4, 0, 2])))[:2] == bytes([4, 4])  # still serving
+
+
+async def test_diagnostics_echo_and_device_identification_are_answered(raw) -> None:
+    echo = bytes([8]) + struct.pack(">H", 0) + b"\x12\x34"
+    assert await raw.ask(echo) == echo
+    reply = await raw.ask(bytes([0x2B, 0x0E, 0x01, 0x00]))
+    assert reply[:3] == bytes([0x2B, 0x0E, 0x01]) and b"plant-emulator" in reply
+
+
+@pytest.mark.parametrize(
+    "pdu",
+    [
+        bytes([3, 0, 100, 0x03, 0xE8]),  # 1000 registers (at most 125)
+        bytes([1, 0, 0, 0x0F, 0xA0]),  # 4000 coils (at most 2000)
+        bytes([3, 0, 100]),  # quantity missing
+        bytes([16, 0, 102, 0, 2, 3, 0, 0, 0]),  # byte count 3 for 2 registers
+        bytes([8, 0]),  # sub-function cut short
+    ],
+    ids=["too-many-registers", "too-many-coils", "short", "byte-count", "diag-short"],
+)
+async def test_malformed_request_is_illegal_data_value_with_its_function_code(
+    raw, pdu, caplog
+) -> None:
+    with caplog.at_level(logging.DEBUG):
+        reply = await raw.ask(pdu)
+    assert reply == bytes([pdu[0] | 0x80, 3])
+    assert not [r for r in caplog.records if r.levelno >= logging.WARNING or r.exc_info]
+
+
+async def test_fuzzed_requests_never_make_a_traceback(tank, raw, caplog) -> None:
+    """2000 random requests (seeded): a well-formed answer to each, no traceback, no ERROR.
+
+    The issue saw 815 tracebacks in 60 s of this (KeyError in pymodbus' diagnostics).
+    """
+    emu, _ = tank
+    rng = random.Random(10)
+    data_codes = [1, 2, 3, 4, 5, 6, 15, 16, 22, 23]
+    answers: dict[int, int] = {}
+    with caplog.at_level(logging.INFO):
+        for _ in range(2000):
+            fc = rng.choice([rng.randrange(1, 0x80), 8, 8, 0x2B, rng.choice(data_codes)])
+            payload = bytes(rng.randrange(256) for _ in range(rng.randrange(1, 12)))
+            reply = await raw.ask(bytes([fc]) + payload)
+            assert reply[0] in (fc, fc | 0x80)
+            if reply[0] & 0x80:
+                assert len(reply) == 2
+                answers[reply[1]] = answers.get(reply[1], 0) + 1
+    assert not [r for r in caplog.records if r.levelno >= logging.ERROR or r.exc_info]
+    # what it did: mostly ILLEGAL_FUNCTION, ILLEGAL_DATA_VALUE for malformed data codes,
+    # ILLEGAL_DATA_ADDRESS outside the map; never SLAVE_DEVICE_FAILURE (a failure inside)
+    assert set(answers) <= {1, 2, 3}
+    assert answers[1] > 1000 and answers[3] > 100
+    assert emu.runner.faults() == []
