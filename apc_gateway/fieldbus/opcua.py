@@ -76,10 +76,11 @@ from typing import Any
 
 from asyncua import Client, ua
 from asyncua.client.ua_client import UaClientState
-from asyncua.common.utils import ServiceError
+from asyncua.common.utils import Buffer, ServiceError
 from asyncua.crypto.security_policies import SecurityPolicyBasic256Sha256
 from asyncua.crypto.truststore import TrustStore
 from asyncua.crypto.validator import CertificateValidator, CertificateValidatorOptions
+from asyncua.ua.ua_binary import nodeid_from_binary, struct_from_binary
 from cryptography import x509
 from cryptography.hazmat.primitives import serialization
 from cryptography.hazmat.primitives.asymmetric import rsa
@@ -776,6 +777,7 @@ class OpcUaAdapter:
         material = await self._load_material(sec) if sec is not None else None
         endpoint = await self._choose_endpoint(sec)
         client = Client(plant.endpoint, timeout=self._connect_timeout)
+        _report_channel_faults(client)
         client.name = client.description = "apc-gateway"
         client.product_uri = "urn:apc-gateway"
         client.application_uri = sec.application_uri if sec is not None else _CLIENT_URI_DEFAULT
@@ -1048,6 +1050,8 @@ class OpcUaAdapter:
                     why = f"the server refused an anonymous session: {name}"
                 return self._refuse(OpcUaSecurityError, why)
             if name in _CERT_REFUSED and sec is not None and material is not None:
+                if name == "BadSecurityChecksFailed":  # what most non-asyncua servers say
+                    name += ": the server gives no reason, most often it does not trust us"
                 return self._refuse(
                     OpcUaSecurityError,
                     f"the server refused our client certificate: {name} (add "
@@ -1061,6 +1065,13 @@ class OpcUaAdapter:
         if isinstance(exc, ua.UaError) and "certificate" in str(exc).lower():
             return self._refuse(OpcUaSecurityError, f"session refused: {exc}")
         refusal = self._transport_refusal(exc, "the session handshake")
+        if sec is not None and isinstance(exc, AssertionError):  # asyncua: no channel
+            reason = (
+                f"the server did not open the {sec.policy} {sec.mode} channel; it may have "
+                f"refused our client certificate (add {sec.certificate} to the server's "
+                "trusted certificates)"
+            )
+            return _Refused(OpcUaSecurityError(f"OPC UA {self._where}: {reason}"), reason)
         if sec is not None and isinstance(exc, OSError | TimeoutError):
             reason = (
                 f"{refusal.reason} (with {sec.policy} {sec.mode}: the server may have refused "
@@ -1319,6 +1330,53 @@ class _Refused(Exception):  # noqa: N818 (internal carrier, never escapes)
         super().__init__(reason)
         self.error = error
         self.reason = reason
+
+
+_SERVICE_FAULT = ua.FourByteNodeId(ua.ObjectIds.ServiceFault_Encoding_DefaultBinary)
+
+
+def _service_fault_code(body: Buffer) -> int | None:
+    """The ServiceResult of a message body that is a ServiceFault, else None."""
+    try:
+        data = body.copy()
+        if nodeid_from_binary(data) != _SERVICE_FAULT:
+            return None
+        return int(struct_from_binary(ua.ResponseHeader, data).ServiceResult.value)
+    except Exception:  # not decodable: let asyncua handle it as before
+        return None
+
+
+def _report_channel_faults(client: Client) -> None:
+    """Make a ServiceFault answer to OpenSecureChannel a status error of the handshake.
+
+    asyncua 2.1 decodes any answer to OpenSecureChannel as an OpenSecureChannelResponse.
+    Servers it did not write (node-opcua, PLCs) refuse a channel, e.g. for an untrusted
+    client certificate, with a ServiceFault (``BadSecurityChecksFailed``): asyncua then
+    logs a traceback (NotEnoughData) and fails the handshake with a bare
+    ``AssertionError``. Raised from the protocol's message hook instead, the status
+    reaches asyncua's own error path (one log line, the pending request fails with it)
+    and :meth:`OpcUaAdapter._session_refusal` gives the hint about our certificate.
+    """
+    uaclient = client.uaclient
+    make = uaclient._make_protocol
+
+    def make_protocol() -> Any:
+        protocol = make()
+        process = protocol._process_received_message
+
+        def checked(msg: Any) -> None:
+            if isinstance(msg, ua.Message) and isinstance(
+                msg.SecurityHeader(), ua.AsymmetricAlgorithmHeader
+            ):
+                code = _service_fault_code(msg.body())
+                if code is not None:
+                    raise ua.UaStatusCodeError(code)
+            process(msg)
+
+        protocol._process_received_message = checked
+        return protocol
+
+    uaclient._make_protocol = make_protocol
 
 
 def _kill(client: Client) -> None:
