@@ -18,6 +18,7 @@ import json
 import os
 import shutil
 import subprocess
+import time
 from collections.abc import AsyncIterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -27,7 +28,7 @@ import pytest_asyncio
 
 from apc_gateway.certs import create_client_certificate
 from apc_gateway.config.models import OpcUaPlant, OpcUaSecurity, SecretRef
-from apc_gateway.fieldbus import Quality
+from apc_gateway.fieldbus import FieldbusError, FieldbusTimeout, Quality
 from apc_gateway.fieldbus.opcua import OpcUaAdapter, OpcUaPoint, OpcUaSecurityError
 
 NODE_DIR = Path(__file__).resolve().parent / "node"
@@ -95,7 +96,11 @@ async def _ready_line(stdout: asyncio.StreamReader) -> dict[str, object]:
 
 
 def _adapter(
-    server: NodeServer, certs: Path, name: str, monkeypatch: pytest.MonkeyPatch
+    server: NodeServer,
+    certs: Path,
+    name: str,
+    monkeypatch: pytest.MonkeyPatch,
+    timeout_s: float = 1.0,
 ) -> OpcUaAdapter:
     monkeypatch.setenv("APC_TEST_OPCUA_PASSWORD", PASSWORD)
     security = OpcUaSecurity(
@@ -110,7 +115,9 @@ def _adapter(
         protocol="opcua",
         endpoint=server.endpoint,
         namespace_uri="urn:apc-gateway:plant-emulator:quadtank",
-        timeout_s=1.0,
+        timeout_s=timeout_s,
+        reconnect_initial_s=0.01,
+        reconnect_max_s=0.02,
         security=security,
         require_security=True,
     )
@@ -163,3 +170,35 @@ async def test_trusted_client_certificate_connects_and_reads(
     assert reading.values["y1"].quality is Quality.GOOD
     assert reading.values["y1"].value == 5.48
     assert adapter.stats.security == "Basic256Sha256 SignAndEncrypt, user 'operator'"
+
+
+async def test_reply_racing_the_timeout_is_a_timeout_with_node_opcua(
+    server: NodeServer, certs: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Defect 1 against a server asyncua did not write (it was seen once there too).
+
+    The event loop is blocked for 0.35 s right after the request went out: node-opcua
+    answers meanwhile, and the reply and the 0.25 s deadline are handled in one loop
+    iteration, which makes asyncua raise CancelledWithResultError every time.
+    """
+    adapter = _adapter(server, certs, "trusted", monkeypatch, timeout_s=0.25)
+    loop = asyncio.get_running_loop()
+    outcomes = []
+    try:
+        for _ in range(3):
+            for _ in range(20):  # a session (again: a timeout gives it up)
+                try:
+                    await adapter.read()
+                    break
+                except FieldbusError:
+                    await asyncio.sleep(0.05)
+            loop.call_soon(time.sleep, 0.35)
+            try:
+                await adapter.read()
+                outcomes.append("read")
+            except FieldbusTimeout:
+                outcomes.append("timeout")
+    finally:
+        await adapter.close()
+    assert outcomes == ["timeout"] * 3
+    assert adapter.stats.stray_cancellations == 3
