@@ -2,8 +2,9 @@
 
 It builds, for each loop file, a fieldbus adapter (Modbus TCP), a telemetry sink (Zenoh,
 one session per distinct transport setting) and a :class:`~apc_gateway.runtime.ControlLoop`,
-runs the loops concurrently, and shuts them all down on SIGTERM/SIGINT. A loop that fails
-is logged and restarted after a pause; it never stops the others.
+runs the loops concurrently, and shuts them all down on SIGTERM/SIGINT. A loop whose task
+ends other than by a stop request (an exception of any class, or a return) is logged and
+restarted with backoff, and says so in an event; it never stops the others.
 """
 
 from __future__ import annotations
@@ -12,6 +13,7 @@ import asyncio
 import contextlib
 import logging
 import signal
+import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -20,14 +22,20 @@ from typing import Any
 from apc_gateway.config.models import LoopConfig, TelemetryConfig
 from apc_gateway.fieldbus.base import FieldbusAdapter
 from apc_gateway.runtime import ControlLoop, LoopStatus, SignalPlan
-from apc_gateway.runtime.plan import HEARTBEAT, MODE, applied_signal, setpoint_signal
+from apc_gateway.runtime.guard import ends_task
+from apc_gateway.runtime.plan import ACK, HEARTBEAT, MODE, applied_signal, setpoint_signal
 from apc_gateway.telemetry.base import NullSink, TelemetrySink
 
 __all__ = ["LoopSpec", "build_adapter", "build_sinks", "run_service", "state_path_for"]
 
 _log = logging.getLogger(__name__)
 
-_RESTART_DELAY_S = 5.0
+_RESTART_DELAY_S = 1.0
+"""First pause (wall s) before a failed loop is restarted; it doubles on each failure."""
+_RESTART_MAX_S = 60.0
+"""Longest pause between restarts (wall s)."""
+_HEALTHY_S = 60.0
+"""A loop that ran this long (wall s) before failing restarts after the first pause again."""
 
 
 @dataclass(frozen=True)
@@ -58,6 +66,8 @@ def _locations(cfg: LoopConfig, kind: str) -> dict[str, Any]:
         where[MODE] = getattr(cfg.mode, kind)
     if cfg.heartbeat is not None and getattr(cfg.heartbeat, kind) is not None:
         where[HEARTBEAT] = getattr(cfg.heartbeat, kind)
+    if cfg.ack is not None and getattr(cfg.ack, kind) is not None:
+        where[ACK] = getattr(cfg.ack, kind)
     return where
 
 
@@ -154,18 +164,47 @@ def state_path_for(spec: LoopSpec, state_dir: Path | None) -> Path | None:
     return path if path.is_absolute() else spec.path.parent / path
 
 
-async def _supervise(loop_factory: Callable[[], ControlLoop], stop: asyncio.Event) -> None:
-    """Run a loop; if it dies (a defect), log it and start a fresh one after a pause."""
+async def _supervise(
+    loop_factory: Callable[[], ControlLoop],
+    stop: asyncio.Event,
+    *,
+    first_delay_s: float = _RESTART_DELAY_S,
+    max_delay_s: float = _RESTART_MAX_S,
+) -> None:
+    """Run a loop until ``stop``; restart it, with backoff, whenever it ends otherwise.
+
+    A loop's task may end only on a stop request. An exception of any class (but
+    interpreter exit and a genuine cancellation of this task) or a return without a stop
+    request is logged, announced as a ``loop_restart`` event by the next instance, and
+    followed by a fresh loop after a pause that doubles from ``first_delay_s`` up to
+    ``max_delay_s`` (and starts again from ``first_delay_s`` after a healthy minute).
+    """
+    delay = first_delay_s
+    note: str | None = None
     while not stop.is_set():
         loop = loop_factory()
+        if note is not None:
+            loop.announce("loop_restart", "error", note, {"delay_s": delay})
+        started = time.monotonic()
         try:
             await loop.run(stop)
-        except Exception:
-            _log.exception("%s: the loop failed; restarting in %.0f s", loop.name, _RESTART_DELAY_S)
-            with contextlib.suppress(TimeoutError):
-                await asyncio.wait_for(stop.wait(), _RESTART_DELAY_S)
+        except BaseException as exc:
+            if ends_task(exc):
+                raise
+            why = f"failed: {exc!r}"[:300]
+            _log.error("%s: the loop %s", loop.name, why, exc_info=exc)
         else:
-            return
+            if stop.is_set():
+                return
+            why = "ended without a stop request"
+            _log.error("%s: the loop %s", loop.name, why)
+        if time.monotonic() - started > _HEALTHY_S:
+            delay = first_delay_s
+        note = f"the loop {why}; restarted after {delay:g} s"
+        _log.warning("%s: restarting in %g s", loop.name, delay)
+        with contextlib.suppress(TimeoutError):
+            await asyncio.wait_for(stop.wait(), delay)
+        delay = min(2 * delay, max_delay_s)
 
 
 async def run_service(

@@ -432,9 +432,22 @@ def _cmd_run(args: argparse.Namespace) -> int:
         for line in exc.errors:
             print(line, file=sys.stderr)
         return 2
-    if args.state_dir is not None and not args.state_dir.is_dir():
-        print(f"apc-gateway: --state-dir {args.state_dir}: not a directory", file=sys.stderr)
-        return 2
+    if args.state_dir is not None:
+        try:
+            args.state_dir.mkdir(mode=0o700, parents=True, exist_ok=True)
+        except FileExistsError:
+            print(f"apc-gateway: --state-dir {args.state_dir}: not a directory", file=sys.stderr)
+            return 2
+        except OSError as exc:
+            print(
+                f"apc-gateway: --state-dir {args.state_dir}: cannot create it "
+                f"({exc.strerror or exc})",
+                file=sys.stderr,
+            )
+            return 2
+        if not args.state_dir.is_dir():
+            print(f"apc-gateway: --state-dir {args.state_dir}: not a directory", file=sys.stderr)
+            return 2
     if args.health_file is not None and not args.health_file.parent.is_dir():
         print(
             f"apc-gateway: --health-file {args.health_file}: "

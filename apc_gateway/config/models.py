@@ -15,6 +15,7 @@ from typing import Annotated, Literal
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 __all__ = [
+    "AckConfig",
     "AdaptationConfig",
     "CommandsConfig",
     "ControllerConfig",
@@ -89,14 +90,32 @@ def _check_range(value: tuple[float, float]) -> tuple[float, float]:
 
 
 class OutputSignal(_Model):
-    """A controlled variable: a measurement with its setpoint."""
+    """A controlled variable: a measurement with its setpoint.
+
+    Frozen-sensor check: the value is BAD when it stays bit-for-bit identical for
+    ``frozen_cycles`` readings while an input of ``frozen_inputs`` (default: all) moved
+    by at least ``frozen_input_travel`` of its span (``None`` disables this check), or
+    for ``frozen_after_s`` plant seconds whatever the inputs did (off by default: a
+    steady, well-filtered or quantised sensor reads constant for long periods).
+
+    Model check (``model_check``): a reading whose one-step prediction error exceeds
+    ``model_check_sigmas`` times the loop's recent error band plus ``model_check_floor``
+    (default 5 % of ``range``) is a suspect measurement: BAD and latched like a rate
+    violation.
+    """
 
     name: Annotated[str, Field(pattern=_NAME)]
     modbus: Register | None = None
     node: str | None = None
     range: tuple[FiniteFloat, FiniteFloat]
     max_rate: PositiveFloat | None = None
-    frozen_cycles: Annotated[int, Field(ge=2)] | None = None
+    frozen_cycles: Annotated[int, Field(ge=2, le=100_000)] = 20
+    frozen_input_travel: Annotated[float, Field(gt=0, le=1, allow_inf_nan=False)] | None = 0.05
+    frozen_inputs: list[Annotated[str, Field(pattern=_NAME)]] | None = None
+    frozen_after_s: PositiveFloat | None = None
+    model_check: bool = True
+    model_check_sigmas: Annotated[float, Field(ge=3, le=1000, allow_inf_nan=False)] = 8.0
+    model_check_floor: PositiveFloat | None = None
     setpoint_modbus: Register | None = None
     setpoint_node: str | None = None
     setpoint_range: tuple[FiniteFloat, FiniteFloat] | None = None
@@ -113,6 +132,13 @@ class OutputSignal(_Model):
         if not lo <= self.setpoint_default <= hi:
             raise ValueError(f"setpoint_default {self.setpoint_default} is outside [{lo}, {hi}]")
         return self
+
+    @property
+    def model_check_band(self) -> float:
+        """Smallest prediction error judged a suspect measurement (output units)."""
+        if self.model_check_floor is not None:
+            return self.model_check_floor
+        return 0.05 * (self.range[1] - self.range[0])
 
 
 class InputSignal(_Model):
@@ -238,6 +264,7 @@ class ModeConfig(_Model):
     bad_cycles_to_hold: Annotated[int, Field(ge=1)] = 3
     bumpless_cycles: Annotated[int, Field(ge=1)] = 10
     hold_output: Literal["last", "safe"] = "last"
+    on_stop: Literal["MANUAL", "MONITOR", "HOLD", "keep"] = "MANUAL"
 
     @field_validator("codes")
     @classmethod
@@ -255,6 +282,17 @@ class HeartbeatConfig(_Model):
     modbus: Register | None = None
     node: str | None = None
     modulo: Annotated[int, Field(ge=2, le=65536)] = 65536
+
+
+class AckConfig(_Model):
+    """The register an HMI writes (any non-zero value) to acknowledge latched measurements.
+
+    The gateway writes it back to 0 once it has acted, so the next acknowledgement is a
+    new change.
+    """
+
+    modbus: Register | None = None
+    node: str | None = None
 
 
 class DriverConfig(_Model):
@@ -345,6 +383,7 @@ class LoopConfig(_Model):
     inputs: Annotated[list[InputSignal], Field(min_length=1, max_length=64)]
     mode: ModeConfig = ModeConfig()
     heartbeat: HeartbeatConfig | None = None
+    ack: AckConfig | None = None
     controller: ControllerConfig
     persistence: PersistenceConfig = PersistenceConfig()
     telemetry: TelemetryConfig = TelemetryConfig()
@@ -363,6 +402,14 @@ class LoopConfig(_Model):
         _check_shape(c.prior.B, (c.m, r, s), "controller.prior.B")
         if isinstance(c.driver, list) and len(c.driver) != r:
             raise ValueError(f"controller.driver: give one driver or {r} (one per output)")
+        inputs = {i.name for i in self.inputs}
+        for k, o in enumerate(self.outputs):
+            unknown = sorted(set(o.frozen_inputs or ()) - inputs)
+            if unknown:
+                raise ValueError(
+                    f"outputs[{k}].frozen_inputs: {', '.join(unknown)} is not an input "
+                    f"(inputs: {', '.join(sorted(inputs))})"
+                )
         thr = c.adaptation.reset_threshold
         if isinstance(thr, list) and len(thr) != r:
             raise ValueError(
@@ -399,6 +446,8 @@ def _check_modbus_points(cfg: LoopConfig) -> None:
         need(cfg.mode.modbus, "mode.modbus", True)
     if cfg.heartbeat is not None:
         need(cfg.heartbeat.modbus, "heartbeat.modbus", True)
+    if cfg.ack is not None:
+        need(cfg.ack.modbus, "ack.modbus", True)
     # overlapping registers in the same table are a typo
     spans: list[tuple[str, int, int, str]] = []
     for where, reg in _registers(cfg):
@@ -439,6 +488,8 @@ def _nodes(cfg: LoopConfig) -> list[tuple[str, str]]:
         out.append(("mode.node", cfg.mode.node))
     if cfg.heartbeat and cfg.heartbeat.node:
         out.append(("heartbeat.node", cfg.heartbeat.node))
+    if cfg.ack and cfg.ack.node:
+        out.append(("ack.node", cfg.ack.node))
     return out
 
 
@@ -458,4 +509,6 @@ def _registers(cfg: LoopConfig) -> list[tuple[str, Register]]:
         out.append(("mode.modbus", cfg.mode.modbus))
     if cfg.heartbeat and cfg.heartbeat.modbus:
         out.append(("heartbeat.modbus", cfg.heartbeat.modbus))
+    if cfg.ack and cfg.ack.modbus:
+        out.append(("ack.modbus", cfg.ack.modbus))
     return out

@@ -324,6 +324,15 @@ class MimoApc:
         """``y_d(k+Np)`` of the last sample, shape ``(r,)`` (the setpoint in manual)."""
         return self.driver.desired(self._driver_y, self._sp_history())
 
+    def predict_output(self) -> np.ndarray:
+        """A-priori prediction of the next output ``y(k+1)`` from the histories, ``(r,)``.
+
+        Valid after :meth:`step` or :meth:`track` at sample ``k`` (the input ``u(k)`` is
+        in the regressor); it is the prediction the estimator compares ``y(k+1)`` with.
+        Changes nothing.
+        """
+        return self._M @ self._x
+
     def _sp_history(self) -> np.ndarray:
         if self._first_order:
             return self._sp.reshape(1, -1)

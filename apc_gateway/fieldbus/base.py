@@ -74,6 +74,13 @@ class Reading:
     finished: float
     meta: Mapping[str, float] = field(default_factory=dict)
 
+    def get(self, name: str) -> SignalValue:
+        """The value of signal ``name``; BAD when the adapter left it out (a defect)."""
+        sample = self.values.get(name)
+        if sample is None:
+            return SignalValue(math.nan, Quality.BAD, f"{name}: missing from the reading")
+        return sample
+
 
 class FieldbusError(ConnectionError):
     """Communication with the device failed (the cycle has no usable data)."""

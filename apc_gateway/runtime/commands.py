@@ -10,6 +10,8 @@ in the loop file); when off the loop does not even subscribe.
 ``cmd/setpoint``       ``{"output": "y1", "value": 6.0}``: a finite number inside the
                        output's setpoint range (``setpoint_range``, else ``range``)
 ``cmd/reset_covariance``  ``{}``: reset the estimator covariance
+``cmd/ack``            ``{}`` or ``{"output": "y1"}``: acknowledge latched measurements
+                       (all, or one output): the loop accepts them as they read now
 =====================  ===============================================================
 
 Every payload may also carry ``"id"`` (a string of at most 64 printable characters),
@@ -55,6 +57,7 @@ __all__ = [
     "MAX_PAYLOAD_BYTES",
     "MAX_PENDING",
     "AcceptedCommand",
+    "AckCommand",
     "Command",
     "CommandError",
     "CommandInbox",
@@ -68,7 +71,7 @@ __all__ = [
 
 _log = logging.getLogger(__name__)
 
-COMMANDS: Final = ("mode", "setpoint", "reset_covariance")
+COMMANDS: Final = ("mode", "setpoint", "reset_covariance", "ack")
 """The command names (last chunk of ``apc/<site>/<loop>/cmd/<name>``)."""
 
 MAX_PAYLOAD_BYTES: Final = 1024
@@ -82,6 +85,7 @@ _FIELDS: Final[Mapping[str, frozenset[str]]] = {
     "mode": frozenset({"mode", "id"}),
     "setpoint": frozenset({"output", "value", "id"}),
     "reset_covariance": frozenset({"id"}),
+    "ack": frozenset({"output", "id"}),
 }
 
 EventFn = Callable[[str, str, str, Mapping[str, Any]], None]
@@ -147,7 +151,24 @@ class ResetCovarianceCommand:
         return "reset covariance"
 
 
-Command = ModeCommand | SetpointCommand | ResetCovarianceCommand
+@dataclass(frozen=True, kw_only=True)
+class AckCommand:
+    """``cmd/ack``: acknowledge latched measurements (one output, or all when None)."""
+
+    output: str | None = None
+    id: str | None = None
+    name: ClassVar[str] = "ack"
+
+    def data(self) -> dict[str, Any]:
+        """The command's fields for an event."""
+        return {"command": self.name, "output": self.output, "id": self.id}
+
+    def describe(self) -> str:
+        """One line for a human."""
+        return f"acknowledge {self.output or 'all outputs'}"
+
+
+Command = ModeCommand | SetpointCommand | ResetCovarianceCommand | AckCommand
 """A validated command."""
 
 
@@ -266,7 +287,7 @@ def parse_command(name: str, payload: bytes, rules: CommandRules) -> Command:
 
     Returns
     -------
-    ModeCommand or SetpointCommand or ResetCovarianceCommand
+    ModeCommand or SetpointCommand or ResetCovarianceCommand or AckCommand
 
     Raises
     ------
@@ -315,6 +336,13 @@ def parse_command(name: str, payload: bytes, rules: CommandRules) -> Command:
                 f"value {value:g} is outside the setpoint range [{lo:g}, {hi:g}] of {output}"
             )
         return SetpointCommand(output=output, index=index, value=value, id=rid)
+    if name == "ack":
+        output = doc.get("output")
+        if output is not None and (not isinstance(output, str) or output not in rules.outputs):
+            raise CommandError(
+                f"unknown output {_short(output)} (outputs: {', '.join(rules.outputs)})"
+            )
+        return AckCommand(output=output, id=rid)
     return ResetCovarianceCommand(id=rid)
 
 

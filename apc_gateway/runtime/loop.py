@@ -3,7 +3,10 @@
 One :class:`ControlLoop` owns one loop file's cycle. It schedules against absolute
 deadlines, sees only the fieldbus and telemetry interfaces, and never lets a fault escape:
 communication loss, bad data and refused writes become quality flags, mode changes and
-events. Faults are logged on the edge: once when they start, once on recovery.
+events; an exception of any class from an adapter or a callback is a fault of the cycle
+(:mod:`apc_gateway.runtime.guard`). Faults are logged on the edge: once when they start,
+once on recovery. The rules the PLC sees (heartbeat, mode register, hand-back on stop)
+are in ``docs/plc-interface.md``.
 """
 
 from __future__ import annotations
@@ -12,7 +15,6 @@ import asyncio
 import contextlib
 import logging
 import math
-import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -21,23 +23,31 @@ from typing import Any
 import numpy as np
 
 from apc_gateway.config.models import LoopConfig
-from apc_gateway.control import DimensionError, MimoApc
+from apc_gateway.control import MimoApc
 from apc_gateway.control.errors import ControlError
 from apc_gateway.fieldbus.base import FieldbusAdapter, FieldbusError, Quality, Reading
 from apc_gateway.telemetry.base import NullSink, TelemetrySink
 
 from .clock import Clock, MonotonicClock
-from .commands import CommandInbox, ModeCommand, SetpointCommand, SetpointOverrides
+from .commands import AckCommand, CommandInbox, ModeCommand, SetpointCommand, SetpointOverrides
 from .controller_factory import build_controller
+from .fault_book import FaultBook
+from .guard import ends_task
+from .loop_state import LoopPersistence
+from .measurements import Measurements
+from .mode_register import ModeRegister
 from .modes import Mode, ModeMachine
-from .persistence import StateFileError, load_state, save_state
 from .plan import SignalPlan
+from .reporting import snapshot, telemetry_record
 from .schedule import PeriodicSchedule
-from .validation import MeasurementCheck, SignalValidator
 
 __all__ = ["ControlLoop", "LoopStatus"]
 
 _log = logging.getLogger(__name__)
+
+_COAST_MAX = 20
+"""Bad cycles the controller coasts on its own predictions before its histories restart
+(from then on a latched measurement is released on its rate envelope alone)."""
 
 
 @dataclass
@@ -60,37 +70,7 @@ class LoopStatus:
     ysp: dict[str, float] = field(default_factory=dict)
     u: dict[str, float] = field(default_factory=dict)
     quality: dict[str, str] = field(default_factory=dict)
-
-
-class _Faults:
-    """Edge-triggered fault bookkeeping: log and emit once on start and once on clear."""
-
-    def __init__(self, loop: ControlLoop) -> None:
-        self._loop = loop
-        self.active: dict[str, tuple[str, float]] = {}
-
-    def raise_(self, key: str, message: str) -> None:
-        if key in self.active:
-            _log.debug("%s: %s (still)", self._loop.name, message)
-            self.active[key] = (message, self.active[key][1])
-            return
-        self.active[key] = (message, self._loop.clock.now())
-        _log.error("%s: %s", self._loop.name, message)
-        self._loop.event("fault", "error", message, {"fault": key})
-
-    def clear(self, key: str) -> None:
-        entry = self.active.pop(key, None)
-        if entry is None:
-            return
-        message, since = entry
-        took = self._loop.clock.now() - since
-        text = f"recovered from: {message} (after {took:.2f} s)"
-        _log.info("%s: %s", self._loop.name, text)
-        self._loop.event("recovery", "info", text, {"fault": key, "duration_s": took})
-
-    def clear_prefix(self, prefix: str, keep: set[str]) -> None:
-        for key in [k for k in self.active if k.startswith(prefix) and k not in keep]:
-            self.clear(key)
+    latched: dict[str, str] = field(default_factory=dict)
 
 
 class ControlLoop:
@@ -130,6 +110,8 @@ class ControlLoop:
     ) -> None:
         if not (math.isfinite(speed) and speed > 0):
             raise ValueError(f"speed must be > 0, got {speed!r}")
+        if not 0.0 <= phase < 1.0:
+            raise ValueError(f"phase must be in [0, 1), got {phase!r}")
         self.config = config
         self.name = config.name
         self.adapter = adapter
@@ -140,42 +122,44 @@ class ControlLoop:
         self.plan = SignalPlan.from_config(config)
         if state_path is None and config.persistence.path is not None:
             state_path = Path(config.persistence.path)
-        self.state_path = state_path
-        if not 0.0 <= phase < 1.0:
-            raise ValueError(f"phase must be in [0, 1), got {phase!r}")
         self.phase = phase
         self.on_cycle = on_cycle
         self.status = LoopStatus(mode=Mode[config.mode.initial])
         self.modes = ModeMachine(Mode[config.mode.initial], config.mode.bad_cycles_to_hold)
-        self.faults = _Faults(self)
+        self.faults = FaultBook(self.name, self.clock.now, self.event, _log)
         self.controller: MimoApc | None = None
-        self._codes = {Mode[k]: v for k, v in config.mode.codes.items()}
-        self._modes_by_code = {v: k for k, v in self._codes.items()}
-        self._validators = [
-            SignalValidator(
-                o.name, MeasurementCheck(o.range[0], o.range[1], o.max_rate, o.frozen_cycles)
-            )
-            for o in config.outputs
-        ]
+        self.measurements = Measurements(config)
+        self.mode_register = ModeRegister(
+            {Mode[k]: v for k, v in config.mode.codes.items()}, self.event
+        )
+        self.persistence = LoopPersistence(self, state_path)
         self._setpoints = np.array([o.setpoint_default for o in config.outputs])
         self._sp_ranges = [o.setpoint_range or o.range for o in config.outputs]
         self._u_ranges = [i.range for i in config.inputs]
         self._u_last: np.ndarray | None = None  # last input the plant was given by us
         self._safe = np.array([i.safe for i in config.inputs])
         self._heartbeat = 0
-        self._mode_register: int | None = None  # last value seen in / written to the PLC
-        self._assert_mode = True  # write our mode into the PLC register at the next chance
+        self._ack_seen: float | None = None
         self._resync = 0
-        self._gap = True
-        self._save_task: asyncio.Task[None] | None = None
-        self._stop_requested = False
+        self._gap = True  # the controller's histories must restart from measured data
+        self._coasted = np.zeros(len(config.outputs), dtype=int)
         # operator commands over telemetry (runtime.commands); None: nothing subscribes
         self.commands: CommandInbox | None = (
             CommandInbox.for_loop(config, self.event) if config.telemetry.commands.enabled else None
         )
         self._sp_overrides = SetpointOverrides()
+        self._announcements: list[tuple[str, str, str, dict[str, Any]]] = []
+
+    @property
+    def state_path(self) -> Path | None:
+        """The persistence file, or None."""
+        return self.persistence.path
 
     # ------------------------------------------------------------------ events
+    def announce(self, kind: str, severity: str, message: str, data: Mapping[str, Any]) -> None:
+        """Queue an event to publish once the loop has registered with its sink."""
+        self._announcements.append((kind, severity, message, dict(data)))
+
     def event(self, kind: str, severity: str, message: str, data: Mapping[str, Any]) -> None:
         """Publish one event on the loop's event channel (never blocks)."""
         # The sink stamps schema, site, loop and sequence number.
@@ -190,15 +174,24 @@ class ControlLoop:
             },
         )
 
-    def _set_mode(self, mode: Mode, reason: str) -> None:
+    def _set_mode(self, mode: Mode, reason: str, *, planned: bool = False) -> None:
+        """Change mode; an automatic change (not requested, not planned) is a WARNING."""
         old = self.status.mode
         if mode == old:
             return
         self.status.mode = mode
-        _log.info("%s: mode %s -> %s (%s)", self.name, old.name, mode.name, reason)
+        requested = planned or "request" in reason
+        _log.log(
+            logging.INFO if requested else logging.WARNING,
+            "%s: mode %s -> %s (%s)",
+            self.name,
+            old.name,
+            mode.name,
+            reason,
+        )
         self.event(
             "mode_change",
-            "info" if "request" in reason else "warning",
+            "info" if requested else "warning",
             f"mode {old.name} -> {mode.name}: {reason}",
             {"from": old.name, "to": mode.name, "reason": reason},
         )
@@ -207,16 +200,20 @@ class ControlLoop:
 
     # --------------------------------------------------------------- the loop
     async def run(self, stop: asyncio.Event) -> None:
-        """Run cycles until ``stop`` is set, then shut down (outputs, state, connection)."""
+        """Run cycles until ``stop`` is set, then shut down (hand-back, state, connection)."""
         self.sink.register_loop(
             self.name, self.snapshot, self.commands.receive if self.commands else None
         )
+        for args in self._announcements:
+            self.event(*args)
+        self._announcements.clear()
+        self.persistence.prepare()
         schedule = PeriodicSchedule(
             self.wall_period, self.clock.now() + self.phase * self.wall_period
         )
         try:
-            with contextlib.suppress(FieldbusError):
-                await self.adapter.connect()
+            with contextlib.suppress(FieldbusError):  # the cycles retry, with backoff
+                await self._guarded("connect", self.adapter.connect())
             while not stop.is_set():
                 await self.clock.sleep_until(schedule.deadline, stop)
                 if stop.is_set():
@@ -225,20 +222,39 @@ class ControlLoop:
                 self.status.jitter_ms = 1e3 * schedule.lateness(started)
                 try:
                     await self.cycle()
-                except Exception as exc:  # a defect must not kill the service: log, hold
+                except BaseException as exc:  # a defect must not kill the service: log, hold
+                    if ends_task(exc):
+                        raise
                     _log.exception("%s: unexpected error in the cycle", self.name)
-                    self.faults.raise_("internal", f"internal error: {exc!r}")
+                    self.faults.raise_("internal", f"internal error: {exc!r}"[:300])
                     self.modes.mode = Mode.HOLD
                     self._set_mode(Mode.HOLD, "internal error")
+                    self._gap = True
                 finished = self.clock.now()
                 overruns = schedule.overruns
                 schedule.advance(finished)
                 self.status.last_cycle_on_time = schedule.overruns == overruns
                 self.status.overruns, self.status.missed = schedule.overruns, schedule.missed
                 if self.on_cycle is not None:
-                    self.on_cycle(self.status)
+                    try:
+                        self.on_cycle(self.status)
+                    except BaseException as exc:
+                        if ends_task(exc):
+                            raise
+                        self.faults.raise_("callback", f"cycle callback failed: {exc!r}"[:300])
         finally:
             await self.shutdown()
+
+    async def _guarded(self, what: str, call: Any) -> Any:
+        """Await an adapter call; any exception but a shutdown becomes a FieldbusError."""
+        try:
+            return await call
+        except FieldbusError:
+            raise
+        except BaseException as exc:
+            if ends_task(exc):
+                raise
+            raise FieldbusError(f"adapter {what} raised {exc!r}"[:300]) from exc
 
     async def cycle(self) -> None:
         """One cycle; public so tests can drive the loop without a scheduler."""
@@ -249,7 +265,7 @@ class ControlLoop:
         st.cycles += 1
         reading: Reading | None = None
         try:
-            reading = await self.adapter.read()
+            reading = await self._guarded("read", self.adapter.read())
             self.faults.clear("comm")
             st.comm_ok = True
         except FieldbusError as exc:
@@ -260,25 +276,24 @@ class ControlLoop:
             self._on_comm_loss()
             self._publish(t0, None)
             return
-        y, good = self._validate(reading)
         writes: dict[str, float] = {}
-        self._handle_mode_register(reading, good, writes)
+        self._handle_ack(reading, writes)
+        y, bad = self._validate(reading)
+        good = not bad.any()
+        self._handle_mode_register(reading, good)
         self._read_setpoints(reading, writes)
         changed, reason = self.modes.observe(inputs_good=good, comm_ok=True)
         if changed:
             self._set_mode(self.modes.mode, reason)
-            self._assert_mode = True
-        u = self._act(reading, y, good, writes)
-        if self._assert_mode and self.plan.mode is not None:
-            writes[self.plan.mode] = float(self._codes[st.mode])
-            self._mode_register = self._codes[st.mode]
-            self._assert_mode = False
-        if good and self.plan.heartbeat is not None:
+            self.mode_register.assert_next = True
+        u = self._act(reading, y, bad, writes)
+        self.mode_register.stage(writes, self.plan.mode, st.mode)
+        if self.plan.heartbeat is not None:  # alive and communicating, in every mode
             self._heartbeat = (self._heartbeat + 1) % self.config.heartbeat.modulo  # type: ignore[union-attr]
             writes[self.plan.heartbeat] = float(self._heartbeat)
         if writes:
             try:
-                await self.adapter.write(writes)
+                await self._guarded("write", self.adapter.write(writes))
                 self.faults.clear("write")
                 if u is not None:
                     self._u_last = u
@@ -286,99 +301,137 @@ class ControlLoop:
                 st.last_error = f"write failed: {exc}"
                 self.faults.raise_("write", f"write failed: {exc}")
                 self._on_comm_loss()
+            except ValueError as exc:  # InvalidCommandError: nothing was sent
+                st.last_error = f"write refused: {exc}"
+                self.faults.raise_("write", f"write refused before sending: {exc}")
         if good:
             st.good_cycles += 1
             if not self.faults.active:
                 st.last_error = ""  # healthy again: the status line stops showing old news
         self._publish(t0, reading)
-        self._maybe_persist()
+        self.persistence.maybe_save(st.cycles)
 
     # ---------------------------------------------------------------- pieces
     def _on_comm_loss(self) -> None:
         changed, reason = self.modes.observe(inputs_good=False, comm_ok=False)
         if changed:
             self._set_mode(self.modes.mode, reason)
-        self._assert_mode = True  # a restarted PLC has lost our mode: write it back
+        self.mode_register.link_lost()
+        # the plant's inputs are unknown while the link is down (the PLC may have shed):
+        # the histories restart from measured data
         self._gap = True
         self.status.inputs_good = False
 
-    def _validate(self, reading: Reading) -> tuple[np.ndarray, bool]:
+    def _handle_ack(self, reading: Reading, writes: dict[str, float]) -> None:
+        """An HMI acknowledgement: a change of the ack register to a non-zero value."""
+        if self.plan.ack is None:
+            return
+        sample = reading.get(self.plan.ack)
+        v = sample.value
+        if sample.quality is not Quality.GOOD or not math.isfinite(v):
+            return
+        if v != 0 and v != self._ack_seen:
+            self.acknowledge(None, "ack register")
+            writes[self.plan.ack] = 0.0
+            v = 0.0
+        self._ack_seen = v
+
+    def acknowledge(self, output: str | None, source: str) -> list[str]:
+        """Accept latched measurements as they read now (one output, or all).
+
+        Returns
+        -------
+        list of str
+            The outputs that were latched.
+        """
+        released = self.measurements.acknowledge(output)
+        names = ", ".join(released) or "nothing latched"
+        _log.warning("%s: acknowledged by %s: %s", self.name, source, names)
+        self.event(
+            "acknowledged",
+            "warning",
+            f"latched measurements acknowledged by {source}: {names}",
+            {"outputs": released, "source": source},
+        )
+        if released:
+            self._gap = True  # the controller restarts from the acknowledged values
+        return released
+
+    def _validate(self, reading: Reading) -> tuple[np.ndarray, np.ndarray]:
+        """Judge the outputs; return their values and a BAD mask, both ``(r,)``."""
         st = self.status
-        y = np.empty(len(self.plan.outputs))
-        good = True
+        ctrl = None if self._gap else self.controller
+        checked = self.measurements.check(
+            reading,
+            reading.finished * self.speed,  # rate limits are per plant second
+            self._applied_fraction(reading),
+            ctrl.predict_output() if ctrl is not None else None,
+            self._coasted + 1,
+        )
+        y = np.array([c.value for c in checked])
         bad_keys: set[str] = set()
-        for i, (name, validator) in enumerate(
-            zip(self.plan.outputs, self._validators, strict=True)
-        ):
-            # rate limits are in plant units per plant second
-            checked = validator.validate(reading.values[name], reading.finished * self.speed)
-            y[i] = checked.value
-            st.y[name] = checked.value
-            st.quality[name] = checked.quality.name
-            if checked.quality is not Quality.GOOD:
-                good = False
+        for name, c in zip(self.plan.outputs, checked, strict=True):
+            st.y[name] = c.value
+            st.quality[name] = c.quality.name
+            if c.quality is not Quality.GOOD:
                 key = f"signal:{name}"
                 bad_keys.add(key)
-                self.faults.raise_(key, f"bad measurement: {checked.detail or name}")
+                self.faults.raise_(key, f"bad measurement: {c.detail or name}")
         self.faults.clear_prefix("signal:", bad_keys)
-        st.inputs_good = good
-        if not good:
+        st.latched = self.measurements.latched()
+        bad = np.array([c.quality is not Quality.GOOD for c in checked])
+        st.inputs_good = not bad.any()
+        if bad.any():
             st.last_error = "bad measurement"
-        return y, good
+        return y, bad
 
-    def _handle_mode_register(self, reading: Reading, good: bool, writes: dict[str, float]) -> None:
+    def _applied_fraction(self, reading: Reading) -> np.ndarray | None:
+        u = self._applied(reading)
+        if u is None:
+            return None
+        lo = np.array([r[0] for r in self._u_ranges])
+        hi = np.array([r[1] for r in self._u_ranges])
+        return (u - lo) / (hi - lo)
+
+    def _handle_mode_register(self, reading: Reading, good: bool) -> None:
         if self.plan.mode is None:
             return
-        sample = reading.values[self.plan.mode]
-        value = sample.value
-        code = int(value) if sample.quality is Quality.GOOD and math.isfinite(value) else None
-        if code is not None and code != value:
-            code = None
-        if self._assert_mode or self._mode_register is None:
-            return  # our own mode goes into the register this cycle (start, reconnection)
-        if code == self._mode_register:
-            return
-        requested = self._modes_by_code.get(code) if code is not None else None
-        if requested is None:
-            self.event(
-                "mode_request_refused",
-                "warning",
-                f"mode register holds {value!r}, not a known mode code",
-                {"value": value},
-            )
-            self._assert_mode = True
-            return
-        changed, reason = self.modes.request(requested, inputs_good=good)
-        self._mode_register = code
-        if changed:
-            self._set_mode(requested, "operator request")
-        elif requested != self.status.mode:
-            self.event("mode_request_refused", "warning", reason, {"requested": requested.name})
-            self._assert_mode = True  # show the operator the mode we are really in
+        mode, reason = self.mode_register.observe(
+            reading.get(self.plan.mode), self.modes, inputs_good=good
+        )
+        if mode is not None:
+            self._set_mode(mode, reason)
 
     def _read_setpoints(self, reading: Reading, writes: dict[str, float]) -> None:
         for i, name in enumerate(self.plan.outputs):
             sig = self.plan.setpoints.get(name)
             if sig is None:
                 continue
-            sample = reading.values[sig]
+            sample = reading.get(sig)
             lo, hi = self._sp_ranges[i]
             v = sample.value
             key = f"setpoint:{name}"
             if sample.quality is Quality.GOOD and math.isfinite(v) and lo <= v <= hi:
                 # a command's setpoint holds until the register changes (runtime.commands)
                 if self._sp_overrides.register_in_charge(name, v) and v != self._setpoints[i]:
+                    old = float(self._setpoints[i])
                     self._setpoints[i] = v
+                    _log.info("%s: setpoint %s %g -> %g (PLC register)", self.name, name, old, v)
+                    self.event(
+                        "setpoint_change",
+                        "info",
+                        f"setpoint {name} {old:g} -> {v:g} (PLC register)",
+                        {"output": name, "from": old, "to": v, "source": "register"},
+                    )
                 self.faults.clear(key)
             else:
                 if key not in self.faults.active:
-                    self.event(
-                        "setpoint_refused",
-                        "warning",
-                        f"setpoint {name} = {v!r} refused (range [{lo}, {hi}]); "
-                        f"keeping {self._setpoints[i]:g}",
-                        {"output": name, "value": v},
+                    text = (
+                        f"setpoint {name} = {v!r} refused (range [{lo:g}, {hi:g}]); "
+                        f"keeping {self._setpoints[i]:g}"
                     )
+                    _log.warning("%s: %s", self.name, text)
+                    self.event("setpoint_refused", "warning", text, {"output": name, "value": v})
                 self.faults.active.setdefault(key, (f"setpoint {name} refused", self.clock.now()))
                 if self.status.mode != Mode.MONITOR:
                     writes[sig] = float(self._setpoints[i])  # show the active setpoint
@@ -394,7 +447,7 @@ class ControlLoop:
                 changed, reason = self.modes.request(cmd.mode, inputs_good=self.status.inputs_good)
                 if changed:
                     self._set_mode(cmd.mode, "operator request (command)")
-                    self._assert_mode = True  # show the new mode in the PLC's mode register
+                    self.mode_register.assert_next = True  # show it in the PLC's register
                     self.commands.applied(accepted, f"mode is {cmd.mode.name}")
                 elif cmd.mode == self.status.mode:
                     self.commands.applied(accepted, reason)
@@ -405,11 +458,12 @@ class ControlLoop:
                 self._setpoints[cmd.index] = cmd.value
                 self._sp_overrides.hold(cmd.output)
                 self.status.ysp[cmd.output] = cmd.value
-                self.commands.applied(
-                    accepted,
-                    f"setpoint {cmd.output} {old:g} -> {cmd.value:g} "
-                    "(until its PLC register changes)",
-                )
+                text = f"setpoint {cmd.output} {old:g} -> {cmd.value:g}"
+                _log.info("%s: %s (command)", self.name, text)
+                self.commands.applied(accepted, f"{text} (until its PLC register changes)")
+            elif isinstance(cmd, AckCommand):
+                released = self.acknowledge(cmd.output, "command")
+                self.commands.applied(accepted, f"released: {', '.join(released) or 'none'}")
             elif self.controller is None:
                 self.commands.not_applied(
                     accepted, "no controller yet (it starts from the initial covariance)"
@@ -418,11 +472,12 @@ class ControlLoop:
                 self.controller.request_covariance_reset()
                 self.commands.applied(accepted, "covariance reset requested")
 
+    # ----------------------------------------------------------- control
     def _applied(self, reading: Reading) -> np.ndarray | None:
         """The inputs the plant really has: read-back, else the command registers."""
         u = np.empty(len(self.plan.inputs))
         for j, name in enumerate(self.plan.inputs):
-            sample = reading.values[self.plan.applied.get(name, name)]
+            sample = reading.get(self.plan.applied.get(name, name))
             lo, hi = self._u_ranges[j]
             if sample.quality is not Quality.GOOD or not math.isfinite(sample.value):
                 return None
@@ -431,8 +486,9 @@ class ControlLoop:
 
     def _ensure_controller(self, y: np.ndarray, u_now: np.ndarray) -> MimoApc:
         if self.controller is None:
-            self.controller = build_controller(self.config, y, u_now)
-            self._warm_start(y, u_now)
+            self.controller = self.persistence.warm_start(
+                lambda: build_controller(self.config, y, u_now), y, u_now
+            )
             self._gap = False
             self._resync = 0 if not self.status.warm_started else self._resync_len()
         elif self._gap:
@@ -445,8 +501,23 @@ class ControlLoop:
         c = self.config.controller
         return max(c.n, c.m) + (1 if c.offset == "delta" else 0)
 
+    def _coast(self, y: np.ndarray, bad: np.ndarray, u_now: np.ndarray) -> None:
+        """A bad cycle: the histories advance on the model's prediction of the bad outputs."""
+        ctrl = self.controller
+        if ctrl is None or self._gap or int(self._coasted.max()) >= _COAST_MAX:
+            self._gap = True
+            return
+        y_coast = np.where(bad, ctrl.predict_output(), y)
+        try:
+            ctrl.track(y_coast, u_now, adapt=False)
+        except ControlError:
+            self._gap = True
+            return
+        self._coasted = np.where(bad, self._coasted + 1, 0)
+        self._resync = self._resync_len()
+
     def _act(
-        self, reading: Reading, y: np.ndarray, good: bool, writes: dict[str, float]
+        self, reading: Reading, y: np.ndarray, bad: np.ndarray, writes: dict[str, float]
     ) -> np.ndarray | None:
         """Compute and stage the commands of this cycle; return what will be applied."""
         mode = self.status.mode
@@ -456,14 +527,18 @@ class ControlLoop:
             if applied is not None
             else (self._u_last if self._u_last is not None else self._initial_inputs())
         )
-        if not good:
-            self._gap = True  # bad data: no step, no track, adaptation paused
+        if bad.any():  # no step and no adaptation on bad data; the last output is held
+            if applied is not None:
+                self._coast(y, bad, u_now)
+            else:
+                self._gap = True
             if mode == Mode.HOLD:
                 u = self._hold_value()
                 self._stage(writes, u)
                 return u
             return None
         ctrl = self._ensure_controller(y, u_now)
+        self._coasted[:] = 0
         adapt = self._resync == 0
         self._resync = max(0, self._resync - 1)
         try:
@@ -484,20 +559,12 @@ class ControlLoop:
             return None
         self.faults.clear("controller")
         for ev in ctrl.drain_events():
-            if ev.kind == "covariance_reset":
-                self.event(
-                    "covariance_reset",
-                    "info",
-                    f"covariance reset ({ev.cause})",
-                    {"cause": ev.cause, "value": ev.value, "sample": ev.sample},
-                )
-            else:
-                self.event(
-                    ev.kind,
-                    "warning",
-                    f"{ev.kind} ({ev.cause})",
-                    {"cause": ev.cause, "value": ev.value, "sample": ev.sample},
-                )
+            self.event(
+                ev.kind,
+                "info" if ev.kind == "covariance_reset" else "warning",
+                f"{ev.kind.replace('_', ' ')} ({ev.cause})",
+                {"cause": ev.cause, "value": ev.value, "sample": ev.sample},
+            )
         if u is not None:
             self.status.u = dict(zip(self.plan.inputs, u.tolist(), strict=True))
         return u
@@ -518,140 +585,45 @@ class ControlLoop:
 
     # ------------------------------------------------------------- telemetry
     def _publish(self, t0: float, reading: Reading | None) -> None:
-        st = self.status
-        st.latency_ms = 1e3 * (self.clock.now() - t0)
-        diag = self.controller.diagnostics if self.controller is not None else None
-        record = {  # the cycle part of an apc-gateway/telemetry/1 record
-            "time": self.clock.wall(),
-            "cycle": st.cycles,
-            "mode": st.mode.name,
-            "y": {k: _num(v) for k, v in st.y.items()},
-            "ysp": {k: _num(v) for k, v in st.ysp.items()},
-            "u": {k: _num(v) for k, v in st.u.items()},
-            "quality": dict(st.quality)
-            if reading is not None
-            else {k: "BAD" for k in self.plan.outputs},
-            "prediction_error": (
-                dict(zip(self.plan.outputs, (_num(v) for v in diag.prediction_error), strict=True))
-                if diag
-                else {}
-            ),
-            "trace_p": _num(diag.trace_p) if diag else None,
-            "resets": diag.resets if diag else 0,
-            "latency_ms": st.latency_ms,
-            "overruns": st.overruns,
-        }
-        self.sink.publish_telemetry(self.name, record)
+        self.status.latency_ms = 1e3 * (self.clock.now() - t0)
+        self.sink.publish_telemetry(self.name, telemetry_record(self, reading is not None))
 
     def snapshot(self) -> dict[str, Any]:
         """Current state and model (the answer of the state query)."""
-        st = self.status
-        out: dict[str, Any] = {
-            "loop": self.name,
-            "site": self.config.site,
-            "mode": st.mode.name,
-            "cycles": st.cycles,
-            "good_cycles": st.good_cycles,
-            "comm_ok": st.comm_ok,
-            "overruns": st.overruns,
-            "missed": st.missed,
-            "jitter_ms": st.jitter_ms,
-            "latency_ms": st.latency_ms,
-            "telemetry_dropped": self.sink.dropped,
-            "last_error": st.last_error,
-            "faults": {k: v[0] for k, v in self.faults.active.items()},
-            "y": dict(st.y),
-            "ysp": dict(st.ysp),
-            "u": dict(st.u),
-        }
-        if self.controller is not None:
-            model = self.controller.model
-            out["diagnostics"] = self.controller.diagnostics.as_dict()
-            out["model"] = {
-                "A": model.A.tolist(),
-                "B": model.B.tolist(),
-                "offset": self.controller.offset,
-            }
-        return out
-
-    # ----------------------------------------------------------- persistence
-    def _state_doc(self) -> dict[str, Any] | None:
-        if self.controller is None:
-            return None
-        return {
-            "controller": dict(self.controller.state()),
-            "mode": self.status.mode.name,
-            "saved_at": time.time(),
-        }
-
-    def _maybe_persist(self) -> None:
-        every = self.config.persistence.every_cycles
-        if self.state_path is None or self.status.cycles % every:
-            return
-        if self._save_task is not None and not self._save_task.done():
-            return  # the previous save is still running: skip, never queue up
-        doc = self._state_doc()
-        if doc is None:
-            return
-        self._save_task = asyncio.get_running_loop().create_task(self._save(doc))
-
-    async def _save(self, doc: dict[str, Any]) -> None:
-        assert self.state_path is not None
-        try:
-            await asyncio.to_thread(save_state, self.state_path, self.name, doc)
-            self.faults.clear("persist")
-        except OSError as exc:
-            self.faults.raise_("persist", f"cannot save state to {self.state_path}: {exc}")
-
-    def _warm_start(self, y: np.ndarray, u_now: np.ndarray) -> None:
-        if self.state_path is None or self.controller is None:
-            return
-        try:
-            doc = load_state(self.state_path, self.name)
-            self.controller.restore(doc["controller"])
-        except FileNotFoundError:
-            _log.info("%s: no saved state at %s: cold start", self.name, self.state_path)
-            return
-        except (
-            StateFileError,
-            DimensionError,
-            ControlError,
-            KeyError,
-            TypeError,
-            ValueError,
-        ) as exc:
-            _log.warning("%s: ignoring saved state (%s): cold start", self.name, exc)
-            self.event("state_ignored", "warning", f"saved state ignored: {exc}", {})
-            self.controller = build_controller(self.config, y, u_now)
-            return
-        self.controller.reset_history(y, u_now)
-        self.status.warm_started = True
-        _log.info("%s: warm start from %s", self.name, self.state_path)
-        self.event("warm_start", "info", f"warm start from {self.state_path}", {})
+        return snapshot(self)
 
     # -------------------------------------------------------------- shutdown
     async def shutdown(self) -> None:
-        """Write the shutdown outputs (unless in MONITOR), persist, close the connection."""
-        shutdown = {i.name: i.shutdown for i in self.config.inputs if i.shutdown is not None}
-        if shutdown and self.status.mode != Mode.MONITOR and self.adapter.connected:
+        """Hand the loop back to the PLC, persist the state, close the connection.
+
+        The mode register gets the ``mode.on_stop`` code (MANUAL by default: the PLC and
+        its operator own the outputs, which keep their last values); inputs with a
+        ``shutdown`` value get it only if the gateway was driving them (AUTO or HOLD).
+        """
+        writes: dict[str, float] = {}
+        if self.status.mode in (Mode.AUTO, Mode.HOLD):
+            writes.update(
+                {i.name: i.shutdown for i in self.config.inputs if i.shutdown is not None}
+            )
+        on_stop = self.config.mode.on_stop
+        if self.plan.mode is not None and on_stop != "keep":
+            writes[self.plan.mode] = float(self.mode_register.codes[Mode[on_stop]])
+        if writes and self.adapter.connected:
             try:
-                await self.adapter.write(shutdown)
-                _log.info("%s: shutdown outputs written", self.name)
-            except FieldbusError as exc:
-                _log.error("%s: could not write the shutdown outputs: %s", self.name, exc)
-        if self._save_task is not None:
-            with contextlib.suppress(Exception):
-                await self._save_task
-        doc = self._state_doc()
-        if doc is not None and self.state_path is not None:
-            try:
-                await asyncio.to_thread(save_state, self.state_path, self.name, doc)
-            except OSError as exc:
-                _log.error("%s: cannot save state to %s: %s", self.name, self.state_path, exc)
+                await self._guarded("write", self.adapter.write(writes))
+                if on_stop != "keep":
+                    self._set_mode(
+                        Mode[on_stop], "gateway stopping: loop handed back", planned=True
+                    )
+                _log.info("%s: stop: wrote %s", self.name, _describe(writes, self.plan.mode))
+            except (FieldbusError, ValueError) as exc:
+                _log.error("%s: stop: could not hand the loop back: %s", self.name, exc)
+        await self.persistence.final_save()
         with contextlib.suppress(FieldbusError):
-            await self.adapter.close()
+            await self._guarded("close", self.adapter.close())
         self.sink.unregister_loop(self.name)
 
 
-def _num(v: float) -> float | None:
-    return float(v) if v is not None and math.isfinite(v) else None
+def _describe(writes: Mapping[str, float], mode_signal: str | None) -> str:
+    parts = [f"{'mode' if k == mode_signal else k} = {v:g}" for k, v in writes.items()]
+    return ", ".join(parts)

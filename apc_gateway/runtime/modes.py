@@ -8,7 +8,10 @@ HOLD      the last good (or configured safe) output is held; entered automatical
           after too many bad cycles or a communication loss
 ========  ===========================================================================
 
-AUTO falls to HOLD on its own; it is never re-entered without an operator request. A
+AUTO (and MANUAL) fall to HOLD on their own after ``bad_cycles_to_hold`` consecutive bad
+cycles; a cycle is bad when its data is bad *or* its communication failed, so one late
+reply holds the last output for one cycle and a real outage reaches HOLD within
+``bad_cycles_to_hold`` periods. AUTO is never re-entered without an operator request. A
 request is a *change* of the PLC's mode register: when the gateway leaves a mode on its
 own it writes the new mode into that register, so the HMI shows it and the operator has
 to write AUTO again.
@@ -38,7 +41,8 @@ class ModeMachine:
     initial : Mode
         Mode at start.
     bad_cycles_to_hold : int
-        Consecutive bad cycles in AUTO or MANUAL that force HOLD.
+        Consecutive bad cycles (bad data or failed communication) in AUTO or MANUAL that
+        force HOLD.
     """
 
     def __init__(self, initial: Mode, bad_cycles_to_hold: int) -> None:
@@ -47,6 +51,7 @@ class ModeMachine:
         self.mode = initial
         self.bad_cycles_to_hold = bad_cycles_to_hold
         self.bad_cycles = 0
+        self.comm_failures = 0
         self.reason = "start"
 
     def request(self, mode: Mode, *, inputs_good: bool) -> tuple[bool, str]:
@@ -60,23 +65,23 @@ class ModeMachine:
         if mode in (Mode.AUTO, Mode.MANUAL) and not inputs_good:
             return False, f"{mode.name} refused: inputs are bad"
         self.mode = mode
-        self.bad_cycles = 0
+        self.bad_cycles = self.comm_failures = 0
         self.reason = "operator request"
         return True, "operator request"
 
     def observe(self, *, inputs_good: bool, comm_ok: bool) -> tuple[bool, str]:
         """Account for one cycle; return ``(changed, reason)`` when it forces HOLD."""
         if inputs_good and comm_ok:
-            self.bad_cycles = 0
+            self.bad_cycles = self.comm_failures = 0
             return False, ""
         self.bad_cycles += 1
-        if self.mode in (Mode.AUTO, Mode.MANUAL):
-            if not comm_ok:
-                self.mode = Mode.HOLD
-                self.reason = "communication lost"
-                return True, self.reason
-            if self.bad_cycles >= self.bad_cycles_to_hold:
-                self.mode = Mode.HOLD
+        if not comm_ok:
+            self.comm_failures += 1
+        if self.mode in (Mode.AUTO, Mode.MANUAL) and self.bad_cycles >= self.bad_cycles_to_hold:
+            self.mode = Mode.HOLD
+            if self.comm_failures == self.bad_cycles:
+                self.reason = f"communication lost for {self.bad_cycles} cycles"
+            else:
                 self.reason = f"{self.bad_cycles} consecutive bad cycles"
-                return True, self.reason
+            return True, self.reason
         return False, ""

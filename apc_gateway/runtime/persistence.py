@@ -8,6 +8,7 @@ loop starts cold.
 
 from __future__ import annotations
 
+import glob
 import hashlib
 import json
 import os
@@ -18,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["FORMAT", "StateFileError", "load_state", "save_state"]
+__all__ = ["FORMAT", "StateFileError", "load_state", "remove_stale_temp_files", "save_state"]
 
 FORMAT = "apc-gateway/state/1"
 
@@ -112,3 +113,30 @@ def load_state(path: Path, loop: str) -> dict[str, Any]:
     if hashlib.sha256(payload.encode()).hexdigest() != doc.get("sha256"):
         raise StateFileError(f"{path}: checksum mismatch (the file was altered or damaged)")
     return _from_jsonable(json.loads(payload))
+
+
+def remove_stale_temp_files(path: Path) -> list[Path]:
+    """Delete the temporary files that interrupted saves of ``path`` left behind.
+
+    Parameters
+    ----------
+    path : Path
+        The state file (its temporaries are ``.<name>.*.tmp`` in the same directory).
+
+    Returns
+    -------
+    list of Path
+        The files removed.
+    """
+    removed = []
+    try:
+        candidates = list(path.parent.glob(f".{glob.escape(path.name)}.*.tmp"))
+    except OSError:
+        return removed
+    for tmp in candidates:
+        try:
+            tmp.unlink()
+        except OSError:
+            continue
+        removed.append(tmp)
+    return removed

@@ -11,13 +11,16 @@ from dataclasses import dataclass
 
 from apc_gateway.config.models import LoopConfig
 
-__all__ = ["HEARTBEAT", "MODE", "SignalPlan"]
+__all__ = ["ACK", "HEARTBEAT", "MODE", "SignalPlan"]
 
 MODE = ":mode"
 """Name of the mode register signal."""
 
 HEARTBEAT = ":heartbeat"
 """Name of the heartbeat register signal."""
+
+ACK = ":ack"
+"""Name of the acknowledge register signal (HMI -> gateway, reset to 0 by the gateway)."""
 
 
 def setpoint_signal(output: str) -> str:
@@ -42,7 +45,7 @@ class SignalPlan:
         Output name -> setpoint signal name, for outputs with an HMI setpoint.
     applied : dict
         Input name -> read-back signal name, for inputs with one.
-    mode, heartbeat : str or None
+    mode, heartbeat, ack : str or None
         Signal names, or None when not configured.
     """
 
@@ -52,6 +55,7 @@ class SignalPlan:
     applied: dict[str, str]
     mode: str | None
     heartbeat: str | None
+    ack: str | None = None
 
     @classmethod
     def from_config(cls, config: LoopConfig) -> SignalPlan:
@@ -81,12 +85,15 @@ class SignalPlan:
                 and has(config.heartbeat.modbus, config.heartbeat.node)
                 else None
             ),
+            ack=(
+                ACK if config.ack is not None and has(config.ack.modbus, config.ack.node) else None
+            ),
         )
 
     @property
     def reads(self) -> tuple[str, ...]:
         """Every signal read each cycle."""
-        extra = [self.mode] if self.mode else []
+        extra = [s for s in (self.mode, self.ack) if s]
         return (
             *self.outputs,
             *self.setpoints.values(),
@@ -98,5 +105,5 @@ class SignalPlan:
     @property
     def writes(self) -> tuple[str, ...]:
         """Every signal the loop may write."""
-        extra = [s for s in (self.mode, self.heartbeat) if s]
+        extra = [s for s in (self.mode, self.heartbeat, self.ack) if s]
         return (*self.inputs, *self.setpoints.values(), *extra)

@@ -1,19 +1,29 @@
-"""Validation of measured values before they reach the controller.
+"""Plausibility checks of measured values before they reach the controller.
 
-A value is BAD when it is not finite, outside its engineering range, changes faster than
-its rate limit, stays bit-for-bit identical for too many cycles (a frozen sensor or a
-stuck PLC input), or arrived with bad protocol quality. Bad data is never written through
-and never fed to the adaptation.
+A value is BAD when it arrived with bad protocol quality, is not finite or is subnormal,
+lies outside its engineering range, has moved further from the last *good* value than
+its rate limit allows in the time since (the envelope ``|y - y_good| <= max_rate * dt``),
+or is frozen (bit-for-bit identical although the loop moved its inputs, or for longer
+than a configured time). A rate violation *latches*: the signal stays BAD until it is
+back inside the envelope of its last good value (and, when the loop can judge it, agrees
+with the model: :mod:`apc_gateway.runtime.model_check`) or an operator acknowledges it.
+Bad data is never written through and never fed to the adaptation.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
+
+import numpy as np
 
 from apc_gateway.fieldbus.base import Quality, SignalValue
 
-__all__ = ["MeasurementCheck", "SignalValidator"]
+__all__ = ["FLOAT32_MIN_NORMAL", "MeasurementCheck", "SignalValidator"]
+
+FLOAT32_MIN_NORMAL = 1.1754943508222875e-38
+"""Smallest normal float32 magnitude; a non-zero reading below it is a subnormal (BAD)."""
 
 
 @dataclass(frozen=True)
@@ -25,20 +35,34 @@ class MeasurementCheck:
     low, high : float
         Engineering range; values outside are BAD.
     max_rate : float or None
-        Largest plausible ``|dy/dt|`` in units per second.
+        Largest plausible ``|dy/dt|`` in units per second (plant time).
     frozen_cycles : int or None
-        A value repeated exactly this many consecutive cycles is BAD (None disables; only
-        for signals with measurement noise).
+        Identical consecutive readings after which the input-travel rule judges the value
+        frozen (None disables the frozen checks that count readings).
+    frozen_input_travel : float or None
+        The value is frozen when, over those readings, one of ``frozen_inputs`` moved by at
+        least this fraction of its span (None: this rule is off).
+    frozen_inputs : tuple of int or None
+        Indexes of the inputs the travel rule watches; None: all.
+    frozen_after_s : float or None
+        A value constant for this many seconds is frozen whatever the inputs did (None:
+        off, the default: a steady, quantised or well-filtered sensor reads constant).
     """
 
     low: float = -math.inf
     high: float = math.inf
     max_rate: float | None = None
     frozen_cycles: int | None = None
+    frozen_input_travel: float | None = None
+    frozen_inputs: tuple[int, ...] | None = None
+    frozen_after_s: float | None = None
 
 
 class SignalValidator:
     """Stateful checker of one measurement stream.
+
+    Call :meth:`validate` once per reading; when a later check of the loop (the model
+    check) refuses a value :meth:`validate` found plausible, call :meth:`reject`.
 
     Parameters
     ----------
@@ -49,17 +73,43 @@ class SignalValidator:
     def __init__(self, name: str, check: MeasurementCheck) -> None:
         self.name = name
         self.check = check
-        self._last_value: float | None = None
-        self._last_time: float | None = None
-        self._repeats = 0
+        self._good: tuple[float, float] | None = None  # last good value and its time
+        self._previous_good: tuple[float, float] | None = None  # for reject()
+        self.latched: str | None = None
+        """Why the signal is latched BAD, or None."""
 
-    def reset(self) -> None:
-        """Forget the history (after a reconnection)."""
-        self._last_value = None
-        self._last_time = None
-        self._repeats = 0
+        self._run_value: float | None = None  # the value of the current identical run
+        self._run_count = 0
+        self._run_since = 0.0
+        self._run_u0: np.ndarray | None = None
+        self._run_travel = 0.0
 
-    def validate(self, sample: SignalValue, t: float) -> SignalValue:
+    @property
+    def last_good(self) -> tuple[float, float] | None:
+        """``(value, time)`` of the last reading judged GOOD, or None."""
+        return self._good
+
+    def acknowledge(self) -> bool:
+        """An operator accepts the signal as it reads now.
+
+        A latch is cleared with its reference (the next reading is the new reference); the
+        count of identical readings of the frozen check restarts.
+
+        Returns
+        -------
+        bool
+            Whether the signal was latched.
+        """
+        self._reset_run()
+        if self.latched is None:
+            return False
+        self.latched = None
+        self._good = self._previous_good = None
+        return True
+
+    def validate(
+        self, sample: SignalValue, t: float, inputs: Sequence[float] | None = None
+    ) -> SignalValue:
         """Return the sample with its quality decided and the reason in ``detail``.
 
         Parameters
@@ -67,36 +117,97 @@ class SignalValidator:
         sample : SignalValue
             As read from the fieldbus (with protocol quality).
         t : float
-            Monotonic read time in seconds.
+            Read time in seconds (plant time: the rate limit is per plant second).
+        inputs : sequence of float, optional
+            The inputs the plant has now, each as a fraction of its span, shape ``(s,)``
+            (for the frozen check's input-travel rule); None when unknown.
         """
         if sample.quality is Quality.BAD:
-            self.reset()
             return sample
         v = sample.value
         if not math.isfinite(v):
-            self.reset()
             return SignalValue(v, Quality.BAD, f"{self.name}: not a finite number ({v})")
+        if v != 0.0 and abs(v) < FLOAT32_MIN_NORMAL:
+            return SignalValue(v, Quality.BAD, f"{self.name}: subnormal value {v!r}")
         c = self.check
-        last, last_t = self._last_value, self._last_time
-        self._last_value, self._last_time = v, t
-        if last is not None and v == last:
-            self._repeats += 1
-        else:
-            self._repeats = 0
+        frozen = self._frozen(v, t, inputs)
         if not c.low <= v <= c.high:
             return SignalValue(
                 v, Quality.BAD, f"{self.name}: {v:g} outside the range [{c.low:g}, {c.high:g}]"
             )
-        if c.max_rate is not None and last is not None and last_t is not None and t > last_t:
-            rate = abs(v - last) / (t - last_t)
-            if rate > c.max_rate:
-                return SignalValue(
-                    v,
-                    Quality.BAD,
-                    f"{self.name}: changes at {rate:.4g}/s, more than {c.max_rate:g}/s",
+        if c.max_rate is not None and self._good is not None:
+            g, tg = self._good
+            allowed = c.max_rate * max(t - tg, 0.0)
+            if abs(v - g) > allowed:
+                reason = (
+                    f"{self.name}: {v:g} is {abs(v - g):.4g} from the last good value {g:g} "
+                    f"of {max(t - tg, 0.0):.3g} s ago, more than the rate limit "
+                    f"{c.max_rate:g}/s allows"
                 )
-        if c.frozen_cycles is not None and self._repeats >= c.frozen_cycles:
-            return SignalValue(
-                v, Quality.BAD, f"{self.name}: frozen at {v:g} for {self._repeats} cycles"
-            )
+                if self.latched is None:
+                    self.latched = reason
+                return SignalValue(v, Quality.BAD, f"{reason} (latched until it is back)")
+        if frozen is not None:
+            return SignalValue(v, Quality.BAD, frozen)
+        self._previous_good, self._good = self._good, (v, t)
+        if self.latched is not None:
+            released = self.latched
+            self.latched = None
+            return SignalValue(v, sample.quality, f"released: {released}")
         return sample
+
+    def reject(self, reason: str) -> SignalValue:
+        """Undo the last GOOD verdict (the model check refused the value) and latch.
+
+        The latch is released like a rate latch: back inside the rate envelope of the last
+        good value and, while the loop can judge it, in agreement with the model.
+
+        Returns
+        -------
+        SignalValue
+            The refused value as BAD with ``reason``.
+        """
+        refused = self._good
+        self._good = self._previous_good
+        self.latched = reason
+        value = refused[0] if refused is not None else math.nan
+        return SignalValue(value, Quality.BAD, f"{reason} (latched until it is back)")
+
+    # ------------------------------------------------------------ frozen
+    def _reset_run(self) -> None:
+        self._run_value = None
+        self._run_count = 0
+        self._run_u0 = None
+        self._run_travel = 0.0
+
+    def _frozen(self, v: float, t: float, inputs: Sequence[float] | None) -> str | None:
+        c = self.check
+        u = None
+        if inputs is not None:
+            arr = np.asarray(inputs, dtype=float)
+            u = arr if c.frozen_inputs is None else arr[list(c.frozen_inputs)]
+            if not np.isfinite(u).all():
+                u = None
+        if v != self._run_value:
+            self._run_value, self._run_count, self._run_since = v, 0, t
+            self._run_u0, self._run_travel = u, 0.0
+            return None
+        self._run_count += 1
+        if u is not None:
+            if self._run_u0 is None or self._run_u0.shape != u.shape:
+                self._run_u0 = u
+            elif u.size:
+                self._run_travel = max(self._run_travel, float(np.max(np.abs(u - self._run_u0))))
+        if (
+            c.frozen_cycles is not None
+            and c.frozen_input_travel is not None
+            and self._run_count >= c.frozen_cycles
+            and self._run_travel >= c.frozen_input_travel
+        ):
+            return (
+                f"{self.name}: frozen at {v:g} for {self._run_count} cycles although the "
+                f"inputs moved {100 * self._run_travel:.3g} % of their span"
+            )
+        if c.frozen_after_s is not None and t - self._run_since >= c.frozen_after_s:
+            return f"{self.name}: frozen at {v:g} for {t - self._run_since:.4g} s"
+        return None

@@ -11,10 +11,12 @@ One `PlantRunner` is shared by every protocol server of an emulator. It
   due count as overruns. Clients polling the servers never advance the plant.
 - holds the writable signals (commands, setpoints, mode request, heartbeat) and
   validates every write against the signal map, atomically for a group of writes.
-- runs the PLC-style heartbeat watchdog: once the heartbeat has been written the first
-  time, the watchdog is armed; when its value then stays unchanged for
-  ``heartbeat_timeout`` wall seconds the safe output is applied instead of the commands
-  and the ``fallback_active`` bit is set, until the next change of the heartbeat.
+- runs the PLC-style heartbeat watchdog (docs/plc-interface.md): once the heartbeat has
+  been written the first time, the watchdog is armed; the gateway's commands are taken
+  only while the heartbeat changes within ``heartbeat_timeout`` wall seconds *and* the
+  mode register says the gateway drives the outputs (AUTO or HOLD). A stale heartbeat in
+  AUTO or HOLD applies the safe output and sets ``fallback_active``, until the heartbeat
+  changes again or the mode register hands the outputs to the HMI (MONITOR, MANUAL).
 - applies the injected faults (`faults.FaultSet`) to the published values and tells the
   servers which communication faults are in force.
 
@@ -45,6 +47,7 @@ from .faults import (
 from .plants import Plant
 from .signal_map import (
     DataType,
+    Mode,
     ReadOnlySignalError,
     Role,
     SignalMap,
@@ -135,7 +138,7 @@ class PlantRunner:
 
         sm = self.signal_map
         self._values: dict[str, float | int | bool] = {}
-        for role in (Role.MODE_REQUEST, Role.HEARTBEAT, Role.ALARM_RESET):
+        for role in (Role.MODE_REQUEST, Role.HEARTBEAT, Role.ALARM_RESET, Role.ACKNOWLEDGE):
             for sig in sm.by_role(role):
                 self._values[sig.name] = False if sig.dtype is DataType.BOOL else 0
         for name, x in zip(self._commands, plant.initial_commands(), strict=True):
@@ -455,20 +458,28 @@ class PlantRunner:
             self._hb_last_change = now
         self._values["heartbeat"] = value
 
+    def _gateway_drives(self) -> bool:
+        """Whether the mode register hands the outputs to the gateway (AUTO or HOLD)."""
+        modes = [self._values[s.name] for s in self.signal_map.by_role(Role.MODE_REQUEST)]
+        return any(m in (Mode.AUTO, Mode.HOLD) for m in modes)
+
     def _check_heartbeat(self, now: float) -> None:
-        if (
+        stale = (
             self._hb_armed
             and self.heartbeat_timeout > 0
-            and not self._fallback
             and now - self._hb_last_change >= self.heartbeat_timeout
-        ):
+        )
+        if not self._fallback and stale and self._gateway_drives():
             self._fallback = True
             self._alarm_latched = True
             _log.error(
-                "heartbeat unchanged for %.3g s: safe output %s applied",
+                "heartbeat unchanged for %.3g s in AUTO/HOLD: safe output %s applied",
                 now - self._hb_last_change,
                 dict(zip(self._commands, self.safe_output.tolist(), strict=True)),
             )
+        elif self._fallback and not self._gateway_drives():
+            self._fallback = False
+            _log.info("mode register hands the outputs to the HMI: commands apply again")
 
     def alarm_reset(self) -> None:
         """Clear the latched alarm; it latches again at once while its cause persists."""

@@ -16,7 +16,8 @@ Layout rules shared by both plants (see ``docs/emulators.md`` for the tables):
 - ``uint16`` occupies one register; ``bool`` one coil or discrete input.
 - Input registers: 0 status word, 1 scheduler overruns, 2-3 plant time, then the
   measurements, the commands the plant really applies, and plant diagnostics.
-- Holding registers: 100 mode request, 101 heartbeat, 102... commands, then setpoints.
+- Holding registers: 100 mode request, 101 heartbeat, 102... commands, then setpoints, then
+  the gateway acknowledge register.
 - Discrete inputs 0-15 mirror the bits of the status word; coil 0 is the alarm reset.
 - OPC UA node ids are ``ns=<idx>;s=<plant>.<signal>`` in the namespace
   ``urn:apc-gateway:plant-emulator:<plant>`` (index 2 on this server; resolve it from the
@@ -104,6 +105,9 @@ class Role(enum.StrEnum):
     """Extra plant or emulator state, not needed for control."""
     ALARM_RESET = "alarm_reset"
     """Momentary command: clears the latched alarm bit."""
+    ACKNOWLEDGE = "acknowledge"
+    """Written non-zero by an HMI to acknowledge the gateway's latched measurements; the
+    gateway writes it back to 0 (stored only, like the mode request)."""
 
 
 class Table(enum.StrEnum):
@@ -397,7 +401,7 @@ class SignalMap:
 # --------------------------------------------------------------------------- builders
 
 _COMMON_BITS: dict[int, tuple[str, str]] = {
-    0: ("fallback_active", "heartbeat lost: safe output applied"),
+    0: ("fallback_active", "heartbeat lost in AUTO/HOLD: safe output applied"),
     1: ("heartbeat_armed", "heartbeat written at least once, watchdog running"),
     2: ("sensor_fault", "sensor fault injected (nan, freeze, noise)"),
     3: ("comm_fault", "communication fault injected (silence, exception, delay)"),
@@ -451,6 +455,8 @@ def _build(
         add(Role.COMMAND, hr, f32, row)
     for row in setpoints:
         add(Role.SETPOINT, hr, f32, row)
+    ack = ("gateway_ack", "", 0, 65535, "HMI: non-zero acknowledges the gateway's latches")
+    add(Role.ACKNOWLEDGE, hr, u16, ack)
     reset = ("alarm_reset", "", 0, 1, "write 1 to clear the latched alarm")
     add(Role.ALARM_RESET, Table.COIL, DataType.BOOL, reset)
     bits = dict(_COMMON_BITS)

@@ -128,6 +128,6 @@ def test_ready_watchdog_status_stopping_over_the_notify_socket(listener, tmp_pat
         log.close()
     err = (tmp_path / "gateway.log").read_text()
     assert "Traceback" not in err, err[-3000:]
-    assert "shutdown outputs written" in err  # HOLD is not MONITOR: the outputs were written
+    assert "stop: wrote mode = 1" in err  # handed back to the PLC (MANUAL), pumps untouched
     with contextlib.suppress(FileNotFoundError):
         assert oct((state / "quadtank.json").stat().st_mode & 0o777) == "0o600"

@@ -10,6 +10,7 @@ import contextlib
 import json
 import math
 import socket
+import tempfile
 import threading
 from collections.abc import AsyncIterator, Callable
 from dataclasses import dataclass, field
@@ -127,6 +128,10 @@ async def gateway(
     stop = asyncio.Event()
     loops: list[ControlLoop] = []
     trace = Trace()
+    scratch = None
+    if state_dir is None:  # never write state next to the shipped configs
+        scratch = tempfile.TemporaryDirectory(prefix="apc-state-")
+        state_dir = Path(scratch.name)
 
     def on_cycle(_: str, st: LoopStatus) -> None:
         trace.add(clock_source(), st)
@@ -151,16 +156,29 @@ async def gateway(
         yield gw
     finally:
         stop.set()
-        await asyncio.wait_for(task, timeout=10)
+        try:
+            await asyncio.wait_for(task, timeout=10)
+        finally:
+            if scratch is not None:
+                scratch.cleanup()
 
 
-async def until(predicate: Callable[[], bool], timeout: float, what: str) -> None:
-    """Wait (real time: the plant is a real-time server) for a condition."""
+async def until(
+    predicate: Callable[[], bool],
+    timeout: float,
+    what: str,
+    show: Callable[[], object] | None = None,
+) -> None:
+    """Wait (real time: the plant is a real-time server) for a condition.
+
+    ``show`` gives what the failure message should include (e.g. the active faults).
+    """
     loop = asyncio.get_running_loop()
     end = loop.time() + timeout
     while not predicate():
         if loop.time() > end:
-            raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+            extra = f": {show()!r}" if show is not None else ""
+            raise AssertionError(f"timed out after {timeout} s waiting for {what}{extra}")
         await asyncio.sleep(0.005)
 
 

@@ -18,7 +18,7 @@ from plant_emulators.servers.plants import make_plant
 SPEED = 40.0  # the tank's 1 s period is 25 ms of wall time
 
 
-async def test_emulator_restart_goes_to_hold_reconnects_and_resumes_on_request():
+async def test_emulator_restart_goes_to_hold_then_monitor_and_resumes_on_request():
     async with emulator(speed=SPEED) as emu:
         _, port = emu.modbus_address
     first = emulator(speed=SPEED, port=port)
@@ -52,21 +52,23 @@ async def test_emulator_restart_goes_to_hold_reconnects_and_resumes_on_request()
                 )
                 # within two periods of the server being back
                 assert reconnected - back <= 2 * cfg.period_s / SPEED + 0.01
-                await asyncio.sleep(0.5)  # 20 periods: still HOLD, no request yet
-                assert gw.loop.status.mode.name == "HOLD"
-                # the gateway wrote its mode into the restarted PLC's register
-                assert emu2.runner.read("mode_request") == 3
+                await asyncio.sleep(0.5)  # 20 periods
+                # the restarted PLC's register reads its power-up MONITOR: a mode with less
+                # authority written during the loss is honoured (docs/plc-interface.md);
+                # the gateway watches and writes nothing to the restarted PLC
+                assert gw.loop.status.mode.name == "MONITOR"
+                assert emu2.runner.read("mode_request") == 0
                 emu2.runner.write("y1_sp", 6.0)
                 emu2.runner.write("mode_request", 2)  # the operator's new request
                 await until(lambda: gw.loop.status.mode.name == "AUTO", 5, "AUTO again")
                 t0 = plant_time(emu2)
                 await until(lambda: plant_time(emu2) > t0 + 80, 10, "80 s of tracking")
                 assert abs(emu2.runner.read("y1") - 6.0) < 0.2
+                assert "write" not in gw.loop.faults.active  # before the test stops the PLC
             finally:
                 await second.__aexit__(None, None, None)
         for s in gw.trace.status:
             assert all(math.isfinite(v) for v in s["u"].values())
-        assert "write" not in gw.loop.faults.active
     finally:
         await first.__aexit__(None, None, None)
 
@@ -120,7 +122,12 @@ async def test_out_of_range_and_frozen_sensors_are_bad():
             await until(lambda: "signal:y1" in gw.loop.faults.active, 3, "frozen y1")
             assert "frozen at" in gw.loop.faults.active["signal:y1"][0]
             emu.clear("all")
-            await until(lambda: "signal:y1" not in gw.loop.faults.active, 3, "y1 recovery")
+            await until(
+                lambda: "signal:y1" not in gw.loop.faults.active,
+                3,
+                "y1 recovery",
+                lambda: gw.loop.faults.active,
+            )
 
 
 def _one_step_rms(model: ArxModel, params) -> float:

@@ -147,7 +147,7 @@ async def test_drone_flies_four_waypoints_over_opcua(drone_emu, tmp_path):
 
 
 # -------------------------------------------------------------------- server restart
-async def test_server_restart_goes_to_hold_reconnects_and_resumes_on_request(tmp_path):
+async def test_server_restart_goes_to_hold_then_monitor_and_resumes_on_request(tmp_path):
     port = free_port()
     first = opcua_emulator(speed=TANK_SPEED, port=port)
     emu = await first.__aenter__()
@@ -190,21 +190,23 @@ async def test_server_restart_goes_to_hold_reconnects_and_resumes_on_request(tmp
                 # within two periods of the server being back
                 assert reconnected - back <= 2 * cfg.period_s / TANK_SPEED + 0.01
                 assert "comm" not in gw.loop.faults.active
-                await asyncio.sleep(0.5)  # 20 periods: still HOLD, no request yet
-                assert gw.loop.status.mode.name == "HOLD"
-                # the gateway wrote its mode into the restarted PLC's node
-                assert emu2.runner.read("mode_request") == 3
+                await asyncio.sleep(0.5)  # 20 periods
+                # the restarted PLC's node reads its power-up MONITOR: a mode with less
+                # authority written during the loss is honoured (docs/plc-interface.md);
+                # the gateway watches and writes nothing to the restarted PLC
+                assert gw.loop.status.mode.name == "MONITOR"
+                assert emu2.runner.read("mode_request") == 0
                 emu2.runner.write("y1_sp", 6.0)
                 emu2.runner.write("mode_request", 2)  # the operator's new request
                 await until(lambda: gw.loop.status.mode.name == "AUTO", 5, "AUTO again")
                 t0 = plant_time(emu2)
                 await until(lambda: plant_time(emu2) > t0 + 80, 10, "80 s of tracking")
                 assert abs(emu2.runner.read("y1") - 6.0) < 0.2
+                assert "write" not in gw.loop.faults.active  # before the test stops the PLC
             finally:
                 await second.__aexit__(None, None, None)
         for s in gw.trace.status:
             assert all(math.isfinite(v) for v in s["u"].values())
-        assert "write" not in gw.loop.faults.active
         assert "internal" not in gw.loop.faults.active
     finally:
         await first.__aexit__(None, None, None)

@@ -9,6 +9,7 @@ import socket
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import pytest
 from conftest import CONFIGS, emulator, free_port, loop_config, plant_time, until
@@ -74,32 +75,30 @@ def emulator_process():
         proc.wait(timeout=10)
 
 
-def test_sigterm_writes_shutdown_outputs_persists_and_exits_0(emulator_process, tmp_path):
-    modbus, control = emulator_process
-    text = (CONFIGS / "quadtank-modbus.toml").read_text()
-    text = text.replace("port = 5020", f"port = {modbus}").replace(
-        'listen = ["tcp/127.0.0.1:7447"]', f'listen = ["tcp/127.0.0.1:{free_port()}"]'
-    )
-    cfg = tmp_path / "tank.toml"
-    cfg.write_text(text)
-    state = tmp_path / "state"
-    state.mkdir()
-    gw = subprocess.Popen(
+def _run_gateway(cfg: Path, state: Path) -> subprocess.Popen[str]:
+    return subprocess.Popen(
         [
-            sys.executable,
-            "-m",
-            "apc_gateway.cli",
-            "run",
-            str(cfg),
-            "--speed",
-            str(SPEED),
-            "--state-dir",
-            str(state),
+            *(sys.executable, "-m", "apc_gateway.cli", "run", str(cfg)),
+            *("--speed", str(SPEED), "--state-dir", str(state)),
         ],
         stdout=subprocess.DEVNULL,
         stderr=subprocess.PIPE,
         text=True,
     )
+
+
+def _tank_file(tmp_path: Path, modbus: int, extra: str = "") -> Path:
+    text = (CONFIGS / "quadtank-modbus.toml").read_text()
+    text = text.replace("port = 5020", f"port = {modbus}").replace(
+        'listen = ["tcp/127.0.0.1:7447"]', f'listen = ["tcp/127.0.0.1:{free_port()}"]'
+    )
+    cfg = tmp_path / "tank.toml"
+    cfg.write_text(text + extra)
+    return cfg
+
+
+def _auto_then_sigterm(gw: subprocess.Popen[str], control: int) -> dict:
+    """Put the loop in AUTO, let it pump, SIGTERM it; return the values before the stop."""
     try:
         _wait(
             lambda: _control(control, {"status": True})["status"]["heartbeat_armed"],
@@ -121,14 +120,45 @@ def test_sigterm_writes_shutdown_outputs_persists_and_exits_0(emulator_process, 
         if gw.poll() is None:
             gw.kill()
             gw.wait()
+    return values
+
+
+def test_sigterm_hands_the_loop_back_persists_and_exits_0(emulator_process, tmp_path):
+    modbus, control = emulator_process
+    state = tmp_path / "state" / "nested"  # created by the gateway (mode 0700)
+    gw = _run_gateway(_tank_file(tmp_path, modbus), state)
+    before = _auto_then_sigterm(gw, control)
     err = gw.stderr.read() if gw.stderr else ""
     assert "Traceback" not in err
-    assert "shutdown outputs written" in err
-    values = _control(control, {"status": True})["status"]["values"]
-    assert values["v1"] == 0.0 and values["v2"] == 0.0  # the configured shutdown outputs
+    assert "stop: wrote mode = 1" in err  # the hand-back code (MANUAL), nothing else
+    status = _control(control, {"status": True})["status"]
+    values = status["values"]
+    assert values["mode_request"] == 1  # MANUAL: the PLC and its operator own the outputs
+    assert values["v1"] > 0.5 and values["v2"] > 0.5  # the pumps keep running
+    assert abs(values["v1"] - before["v1"]) < 1.0
+    time.sleep(3.5)  # past the emulator's 2 s heartbeat timeout: MANUAL never sheds
+    status = _control(control, {"status": True})["status"]
+    assert not status["fallback_active"]
+    assert status["values"]["v1_applied"] == status["values"]["v1"] > 0.5
     saved = json.loads((state / "quadtank.json").read_text())
     assert saved["format"] == "apc-gateway/state/1" and saved["loop"] == "quadtank"
     assert oct((state / "quadtank.json").stat().st_mode & 0o777) == "0o600"
+    assert oct(state.stat().st_mode & 0o777) == "0o700"
+
+
+def test_configured_shutdown_outputs_are_written_on_stop(emulator_process, tmp_path):
+    modbus, control = emulator_process
+    text = _tank_file(tmp_path, modbus).read_text()
+    text = text.replace("safe = 0.0\ninitial = 2.5", "safe = 0.0\nshutdown = 1.0\ninitial = 2.5")
+    text = text.replace('on_stop = "MANUAL"', 'on_stop = "MONITOR"')
+    cfg = tmp_path / "tank.toml"
+    cfg.write_text(text)
+    gw = _run_gateway(cfg, tmp_path / "state")
+    _auto_then_sigterm(gw, control)
+    err = gw.stderr.read() if gw.stderr else ""
+    assert "stop: wrote v1 = 1, v2 = 1, mode = 0" in err, err[-2000:]
+    values = _control(control, {"status": True})["status"]["values"]
+    assert (values["v1"], values["v2"], values["mode_request"]) == (1.0, 1.0, 0)
 
 
 async def test_a_dead_plant_does_not_stop_the_other_loop(tmp_path):

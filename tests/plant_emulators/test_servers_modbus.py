@@ -143,7 +143,7 @@ async def test_refused_writes_use_modbus_exception_codes(tank) -> None:
     assert exc_code(await client.write_registers(2, [0, 0], device_id=1)) == ILLEGAL_ADDRESS
     # illegal addresses
     assert exc_code(await client.write_register(150, 1, device_id=1)) == ILLEGAL_ADDRESS
-    assert exc_code(await client.read_holding_registers(100, count=11, device_id=1)) == 2
+    assert exc_code(await client.read_holding_registers(100, count=12, device_id=1)) == 2
     assert exc_code(await client.read_input_registers(20, count=1, device_id=1)) == 2
     assert exc_code(await client.write_coil(1, True, device_id=1)) == ILLEGAL_ADDRESS
     # another unit id: answered like a gateway whose target does not respond
@@ -175,6 +175,7 @@ async def test_heartbeat_fallback_engages_and_clears(wait_until) -> None:
         plc = Plc(emu, client)
         await plc.write("v1", 6.0)
         await plc.write("heartbeat", 1)
+        await plc.write("mode_request", 2)  # AUTO: the gateway's commands are taken
 
         async def status() -> int:
             return await plc.read("status")

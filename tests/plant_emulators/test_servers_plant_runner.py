@@ -10,6 +10,7 @@ from plant_emulators.servers.faults import FaultSpecError
 from plant_emulators.servers.plant_runner import PlantRunner
 from plant_emulators.servers.plants import UnsupportedOperationError, make_plant
 from plant_emulators.servers.signal_map import (
+    Mode,
     ReadOnlySignalError,
     SignalValueError,
     StatusBit,
@@ -159,8 +160,15 @@ def test_heartbeat_watchdog(fake_clock) -> None:
     assert not r.fallback_active and not bits(r) & StatusBit.HEARTBEAT_ARMED
     r.write("heartbeat", 7)
     assert bits(r) & StatusBit.HEARTBEAT_ARMED
+    # a stale heartbeat while the mode register keeps the outputs with the HMI: no shedding
+    for mode in ("MONITOR", "MANUAL"):
+        r.write("mode_request", Mode[mode])
+        r.tick(fake_clock.advance(5.0))
+        assert not r.fallback_active and list(r.applied) == [5.0, 2.5]
+    r.write("heartbeat", 8)
+    r.write("mode_request", Mode.AUTO)  # the gateway drives the outputs from now on
     r.tick(fake_clock.advance(1.9))
-    r.write("heartbeat", 7)  # same value: does not feed the watchdog
+    r.write("heartbeat", 8)  # same value: does not feed the watchdog
     r.tick(fake_clock.advance(0.1))
     assert r.fallback_active
     assert bits(r) & StatusBit.FALLBACK_ACTIVE and bits(r) & StatusBit.ALARM_LATCHED
@@ -169,7 +177,7 @@ def test_heartbeat_watchdog(fake_clock) -> None:
     assert r.read("v1_applied") == 0.0
     r.write("v1", 6.0)  # stored during fallback, applied after
     assert r.read("v1") == 6.0 and r.read("v1_applied") == 0.0
-    r.write("heartbeat", 8)
+    r.write("heartbeat", 9)
     assert not r.fallback_active and not bits(r) & StatusBit.FALLBACK_ACTIVE
     r.tick(fake_clock.advance(0.01))
     assert list(r.applied) == [6.0, 2.5]
@@ -177,6 +185,15 @@ def test_heartbeat_watchdog(fake_clock) -> None:
     assert bits(r) & StatusBit.ALARM_LATCHED
     r.write("alarm_reset", True)
     assert not bits(r) & StatusBit.ALARM_LATCHED
+    # HOLD is the gateway's too; an operator taking over (MANUAL) ends the fallback
+    r.write("mode_request", Mode.HOLD)
+    r.tick(fake_clock.advance(2.0))
+    assert r.fallback_active
+    r.write("mode_request", Mode.MANUAL)
+    r.tick(fake_clock.advance(0.01))
+    assert not r.fallback_active
+    r.tick(fake_clock.advance(0.01))
+    assert list(r.applied) == [6.0, 2.5]
 
 
 def test_heartbeat_timeout_zero_disables(fake_clock) -> None:
@@ -189,6 +206,7 @@ def test_heartbeat_timeout_zero_disables(fake_clock) -> None:
 def test_alarm_reset_relatches_while_cause_persists(fake_clock) -> None:
     r = tank(fake_clock, heartbeat_timeout=1.0)
     r.write("heartbeat", 1)
+    r.write("mode_request", Mode.AUTO)
     r.tick(fake_clock.advance(1.0))
     assert r.fallback_active
     r.alarm_reset()

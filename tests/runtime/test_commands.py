@@ -59,7 +59,7 @@ def test_rules_come_from_the_loop_file(rules: CommandRules) -> None:
     assert rules.outputs == ("y1", "y2")
     assert rules.setpoint_ranges == ((0.5, 9.5), (0.5, 9.5))
     assert rules.allowed_modes == {Mode.MONITOR, Mode.MANUAL, Mode.AUTO}
-    assert COMMANDS == ("mode", "setpoint", "reset_covariance")
+    assert COMMANDS == ("mode", "setpoint", "reset_covariance", "ack")
 
 
 def test_setpoint_range_falls_back_to_the_output_range() -> None:
@@ -299,6 +299,7 @@ class FakePlc:
             "v1:applied": 2.5,
             "v2:applied": 2.5,
             ":mode": 0.0,
+            ":ack": 0.0,
         }
         self.bad: set[str] = set()
         self.fail = False

@@ -28,20 +28,90 @@ def test_implausible_values_are_bad_with_the_reason(value, check, detail):
     assert out.detail == detail
 
 
-def test_rate_of_change_limit():
+def test_rate_violation_latches_until_back_inside_the_envelope_of_the_last_good_value():
     v = SignalValidator("y1", MeasurementCheck(max_rate=1.0))
     assert v.validate(SignalValue(1.0), 0.0).quality is Quality.GOOD
     assert v.validate(SignalValue(1.5), 1.0).quality is Quality.GOOD
     out = v.validate(SignalValue(4.0), 2.0)
-    assert out.quality is Quality.BAD and "changes at 2.5/s, more than 1/s" in out.detail
-    assert v.validate(SignalValue(4.2), 3.0).quality is Quality.GOOD  # a real step is accepted
+    assert out.quality is Quality.BAD
+    assert out.detail == (
+        "y1: 4 is 2.5 from the last good value 1.5 of 1 s ago, more than the rate limit "
+        "1/s allows (latched until it is back)"
+    )
+    assert v.latched is not None
+    # a sustained jump stays BAD: it is judged against the last GOOD value, not the last one
+    assert v.validate(SignalValue(4.2), 3.0).quality is Quality.BAD  # 2.7 > 1 * 2 s
+    assert v.validate(SignalValue(4.2), 3.5).quality is Quality.BAD  # 2.7 > 2.5
+    back = v.validate(SignalValue(3.4), 3.5)  # 1.9 <= 1 * 2.5 s: inside the envelope
+    assert back.quality is Quality.GOOD and back.detail.startswith("released: y1: 4 is 2.5")
+    assert v.latched is None and v.last_good == (3.4, 3.5)
 
 
-def test_frozen_value_is_detected_and_clears_when_it_moves():
-    v = SignalValidator("y1", MeasurementCheck(frozen_cycles=3))
-    results = [v.validate(SignalValue(2.0), float(t)).quality for t in range(5)]
-    assert results == [Quality.GOOD, Quality.GOOD, Quality.GOOD, Quality.BAD, Quality.BAD]
-    assert v.validate(SignalValue(2.1), 6.0).quality is Quality.GOOD
+def test_a_broken_wire_after_a_nan_is_not_accepted_at_once():
+    v = SignalValidator("y1", MeasurementCheck(low=0.0, high=10.0, max_rate=2.0))
+    assert v.validate(SignalValue(5.5), 0.0).quality is Quality.GOOD
+    assert v.validate(SignalValue(math.nan), 1.0).quality is Quality.BAD
+    assert v.validate(SignalValue(0.01), 2.0).quality is Quality.BAD  # 5.49 > 2 * 2 s
+    assert v.last_good == (5.5, 0.0)
+
+
+def test_subnormal_values_are_bad():
+    v = SignalValidator("y1", MeasurementCheck(low=-1.0, high=1.0))
+    for x in (1e-40, -1e-39, 5e-324):
+        out = v.validate(SignalValue(x), 0.0)
+        assert out.quality is Quality.BAD and out.detail == f"y1: subnormal value {x!r}"
+    assert v.validate(SignalValue(0.0), 0.0).quality is Quality.GOOD
+    assert v.validate(SignalValue(1.2e-38), 1.0).quality is Quality.GOOD  # normal float32
+
+
+def test_acknowledge_releases_a_latch_and_takes_the_value_as_the_new_reference():
+    v = SignalValidator("y1", MeasurementCheck(max_rate=1.0))
+    v.validate(SignalValue(5.0), 0.0)
+    assert v.validate(SignalValue(0.0), 1.0).quality is Quality.BAD
+    assert v.acknowledge() is True
+    assert v.validate(SignalValue(0.0), 2.0).quality is Quality.GOOD
+    assert v.last_good == (0.0, 2.0)
+    assert v.acknowledge() is False  # nothing latched
+
+
+def test_a_steady_sensor_is_never_frozen_when_the_inputs_do_not_move():
+    v = SignalValidator("y1", MeasurementCheck(frozen_cycles=20, frozen_input_travel=0.05))
+    results = {
+        v.validate(SignalValue(5.48193), float(t), [0.25, 0.25]).quality for t in range(5000)
+    }
+    assert results == {Quality.GOOD}
+    # input chatter of 2 % peak to peak around a steady operating point is not travel
+    chatter = [
+        v.validate(SignalValue(5.48193), 5000.0 + t, [0.25 + 0.01 * (-1) ** t, 0.25])
+        for t in range(200)
+    ]
+    assert {c.quality for c in chatter} == {Quality.GOOD}
+
+
+def test_a_value_that_does_not_move_although_the_inputs_did_is_frozen():
+    v = SignalValidator("y1", MeasurementCheck(frozen_cycles=3, frozen_input_travel=0.05))
+    u = [[0.2, 0.5], [0.23, 0.5], [0.26, 0.5], [0.3, 0.5], [0.3, 0.5]]
+    results = [v.validate(SignalValue(2.0), float(t), u[t]) for t in range(5)]
+    assert [r.quality for r in results] == [Quality.GOOD] * 3 + [Quality.BAD] * 2
+    assert results[3].detail == (
+        "y1: frozen at 2 for 3 cycles although the inputs moved 10 % of their span"
+    )
+    assert v.validate(SignalValue(2.01), 6.0, [0.3, 0.5]).quality is Quality.GOOD
+    # only the inputs it watches count
+    w = SignalValidator(
+        "y1", MeasurementCheck(frozen_cycles=3, frozen_input_travel=0.05, frozen_inputs=(1,))
+    )
+    assert {w.validate(SignalValue(2.0), float(t), u[t]).quality for t in range(5)} == {
+        Quality.GOOD
+    }
+
+
+def test_frozen_for_a_configured_time_whatever_the_inputs():
+    v = SignalValidator("y1", MeasurementCheck(frozen_after_s=100.0))
+    assert v.validate(SignalValue(1.0), 0.0).quality is Quality.GOOD
+    assert v.validate(SignalValue(1.0), 99.0).quality is Quality.GOOD
+    out = v.validate(SignalValue(1.0), 100.0)
+    assert out.quality is Quality.BAD and out.detail == "y1: frozen at 1 for 100 s"
 
 
 def test_bad_protocol_quality_passes_through():
@@ -63,9 +133,17 @@ def test_auto_falls_to_hold_and_needs_a_request_to_return():
     assert m.mode is Mode.AUTO
 
 
-def test_comm_loss_forces_hold_at_once_and_auto_is_refused_on_bad_inputs():
-    m = ModeMachine(Mode.AUTO, bad_cycles_to_hold=5)
-    assert m.observe(inputs_good=False, comm_ok=False) == (True, "communication lost")
+def test_communication_failures_count_toward_hold_like_bad_data():
+    m = ModeMachine(Mode.AUTO, bad_cycles_to_hold=3)
+    assert m.observe(inputs_good=False, comm_ok=False) == (False, "")  # one late reply
+    assert m.observe(inputs_good=True, comm_ok=True) == (False, "")
+    assert m.mode is Mode.AUTO
+    assert m.observe(inputs_good=False, comm_ok=False) == (False, "")
+    assert m.observe(inputs_good=False, comm_ok=False) == (False, "")
+    assert m.observe(inputs_good=False, comm_ok=False) == (True, "communication lost for 3 cycles")
     assert m.request(Mode.AUTO, inputs_good=False) == (False, "AUTO refused: inputs are bad")
     assert m.mode is Mode.HOLD
     assert m.request(Mode.MONITOR, inputs_good=False)[0]
+    mixed = ModeMachine(Mode.MANUAL, bad_cycles_to_hold=2)
+    assert mixed.observe(inputs_good=False, comm_ok=True) == (False, "")
+    assert mixed.observe(inputs_good=False, comm_ok=False) == (True, "2 consecutive bad cycles")

@@ -209,6 +209,7 @@ class FakePlc:
             "v1:applied": 2.5,
             "v2:applied": 2.5,
             ":mode": 0.0,
+            ":ack": 0.0,
         }
         self.reads = 0
         self.connected = False

@@ -1,0 +1,84 @@
+"""What a loop publishes: the cycle part of a telemetry record and the state snapshot."""
+
+from __future__ import annotations
+
+import math
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from .loop import ControlLoop
+
+__all__ = ["snapshot", "telemetry_record"]
+
+
+def _num(v: float | None) -> float | None:
+    return float(v) if v is not None and math.isfinite(v) else None
+
+
+def telemetry_record(loop: ControlLoop, have_reading: bool) -> dict[str, Any]:
+    """The cycle part of an ``apc-gateway/telemetry/1`` record (the sink stamps the rest).
+
+    Parameters
+    ----------
+    loop : ControlLoop
+    have_reading : bool
+        False when the cycle's read failed (every quality is then BAD).
+    """
+    st = loop.status
+    ctrl = loop.controller
+    diag = ctrl.diagnostics if ctrl is not None else None
+    outputs = loop.plan.outputs
+    return {
+        "time": loop.clock.wall(),
+        "cycle": st.cycles,
+        "mode": st.mode.name,
+        "y": {k: _num(v) for k, v in st.y.items()},
+        "ysp": {k: _num(v) for k, v in st.ysp.items()},
+        "u": {k: _num(v) for k, v in st.u.items()},
+        "quality": dict(st.quality) if have_reading else dict.fromkeys(outputs, "BAD"),
+        "prediction_error": (
+            dict(zip(outputs, (_num(v) for v in diag.prediction_error), strict=True))
+            if diag
+            else {}
+        ),
+        "trace_p": _num(diag.trace_p) if diag else None,
+        "resets": diag.resets if diag else 0,
+        "latency_ms": st.latency_ms,
+        "overruns": st.overruns,
+    }
+
+
+def snapshot(loop: ControlLoop) -> dict[str, Any]:
+    """Current state and model of a loop (the answer of the state query)."""
+    st = loop.status
+    out: dict[str, Any] = {
+        "loop": loop.name,
+        "site": loop.config.site,
+        "mode": st.mode.name,
+        "cycles": st.cycles,
+        "good_cycles": st.good_cycles,
+        "comm_ok": st.comm_ok,
+        "overruns": st.overruns,
+        "missed": st.missed,
+        "jitter_ms": st.jitter_ms,
+        "latency_ms": st.latency_ms,
+        "telemetry_dropped": loop.sink.dropped,
+        "last_error": st.last_error,
+        "faults": {k: v[0] for k, v in loop.faults.active.items()},
+        "latched": dict(st.latched),
+        "prediction_band": dict(
+            zip(loop.plan.outputs, loop.measurements.band.scale.tolist(), strict=True)
+        ),
+        "y": dict(st.y),
+        "ysp": dict(st.ysp),
+        "u": dict(st.u),
+    }
+    if loop.controller is not None:
+        model = loop.controller.model
+        out["diagnostics"] = loop.controller.diagnostics.as_dict()
+        out["model"] = {
+            "A": model.A.tolist(),
+            "B": model.B.tolist(),
+            "offset": loop.controller.offset,
+        }
+    return out
