@@ -175,16 +175,16 @@ async def _supervise(
 
     A loop's task may end only on a stop request. An exception of any class (but
     interpreter exit and a genuine cancellation of this task) or a return without a stop
-    request is logged, announced as a ``loop_restart`` event by the next instance, and
+    request is logged, published as a ``loop_restart`` event by the next instance, and
     followed by a fresh loop after a pause that doubles from ``first_delay_s`` up to
     ``max_delay_s`` (and starts again from ``first_delay_s`` after a healthy minute).
     """
-    delay = first_delay_s
+    delay = last_delay = first_delay_s
     note: str | None = None
     while not stop.is_set():
         loop = loop_factory()
         if note is not None:
-            loop.announce("loop_restart", "error", note, {"delay_s": delay})
+            loop.event("loop_restart", "error", note, {"delay_s": last_delay})
         started = time.monotonic()
         try:
             await loop.run(stop)
@@ -200,7 +200,7 @@ async def _supervise(
             _log.error("%s: the loop %s", loop.name, why)
         if time.monotonic() - started > _HEALTHY_S:
             delay = first_delay_s
-        note = f"the loop {why}; restarted after {delay:g} s"
+        note, last_delay = f"the loop {why}; restarted after {delay:g} s", delay
         _log.warning("%s: restarting in %g s", loop.name, delay)
         with contextlib.suppress(TimeoutError):
             await asyncio.wait_for(stop.wait(), delay)

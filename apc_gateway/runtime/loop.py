@@ -45,9 +45,8 @@ __all__ = ["ControlLoop", "LoopStatus"]
 
 _log = logging.getLogger(__name__)
 
-_COAST_MAX = 20
-"""Bad cycles the controller coasts on its own predictions before its histories restart
-(from then on a latched measurement is released on its rate envelope alone)."""
+_COAST_CAP = 1_000_000
+"""Cap of the coasting counters (the band grows with their square root)."""
 
 
 @dataclass
@@ -148,7 +147,6 @@ class ControlLoop:
             CommandInbox.for_loop(config, self.event) if config.telemetry.commands.enabled else None
         )
         self._sp_overrides = SetpointOverrides()
-        self._announcements: list[tuple[str, str, str, dict[str, Any]]] = []
 
     @property
     def state_path(self) -> Path | None:
@@ -156,10 +154,6 @@ class ControlLoop:
         return self.persistence.path
 
     # ------------------------------------------------------------------ events
-    def announce(self, kind: str, severity: str, message: str, data: Mapping[str, Any]) -> None:
-        """Queue an event to publish once the loop has registered with its sink."""
-        self._announcements.append((kind, severity, message, dict(data)))
-
     def event(self, kind: str, severity: str, message: str, data: Mapping[str, Any]) -> None:
         """Publish one event on the loop's event channel (never blocks)."""
         # The sink stamps schema, site, loop and sequence number.
@@ -204,9 +198,6 @@ class ControlLoop:
         self.sink.register_loop(
             self.name, self.snapshot, self.commands.receive if self.commands else None
         )
-        for args in self._announcements:
-            self.event(*args)
-        self._announcements.clear()
         self.persistence.prepare()
         schedule = PeriodicSchedule(
             self.wall_period, self.clock.now() + self.phase * self.wall_period
@@ -502,9 +493,14 @@ class ControlLoop:
         return max(c.n, c.m) + (1 if c.offset == "delta" else 0)
 
     def _coast(self, y: np.ndarray, bad: np.ndarray, u_now: np.ndarray) -> None:
-        """A bad cycle: the histories advance on the model's prediction of the bad outputs."""
+        """A bad cycle: the histories advance on the model's prediction of the bad outputs.
+
+        The inputs are known (read back), so the model keeps simulating the bad outputs
+        for as long as they stay bad; when they come back the model check judges them
+        against that simulation (with a band growing like the square root of the gap).
+        """
         ctrl = self.controller
-        if ctrl is None or self._gap or int(self._coasted.max()) >= _COAST_MAX:
+        if ctrl is None or self._gap:
             self._gap = True
             return
         y_coast = np.where(bad, ctrl.predict_output(), y)
@@ -513,7 +509,7 @@ class ControlLoop:
         except ControlError:
             self._gap = True
             return
-        self._coasted = np.where(bad, self._coasted + 1, 0)
+        self._coasted = np.where(bad, np.minimum(self._coasted + 1, _COAST_CAP), 0)
         self._resync = self._resync_len()
 
     def _act(

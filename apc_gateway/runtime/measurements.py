@@ -83,7 +83,7 @@ class Measurements:
             v.validate(reading.get(name), t, inputs)
             for name, v in zip(self.names, self.validators, strict=True)
         ]
-        if prediction is None:  # a released latch stands on the rate envelope alone
+        if prediction is None:  # no model (start, lost link): the rate envelope alone
             return out
         plausible = np.array([c.quality is Quality.GOOD for c in out])
         y = np.array([c.value for c in out])

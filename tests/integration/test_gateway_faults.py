@@ -224,3 +224,17 @@ async def test_warm_start_predicts_better_than_a_cold_start(tmp_path, caplog):
     warnings = [r.getMessage() for r in caplog.records if "ignoring saved state" in r.getMessage()]
     assert len(warnings) == 1
     assert "truncated or corrupt" in warnings[0]
+
+
+async def test_a_steady_noise_free_plant_in_monitor_never_sheds():
+    """The README's emulator (no --noise): a steady plant the gateway only watches."""
+    async with emulator(speed=SPEED, noise=0.0, heartbeat_timeout=0.3) as emu:
+        cfg = loop_config("quadtank-modbus.toml", emu)
+        async with gateway(cfg, speed=SPEED, clock_source=lambda: plant_time(emu)) as gw:
+            await until(lambda: len(gw.trace.t) > 120, 20, "120 cycles in MONITOR")
+            assert gw.loop.status.mode.name == "MONITOR"
+            assert not gw.loop.faults.active, gw.loop.faults.active
+            assert all(s["good"] for s in gw.trace.status[1:])
+            status = emu.runner.status()
+            assert status["heartbeat_armed"] and not status["fallback_active"]
+            assert emu.runner.read("v1_applied") == emu.runner.read("v1") == 2.5
