@@ -114,7 +114,7 @@ def commands_since(plc: FaultyPlc, t: float) -> list[dict[str, float]]:
 
 # ------------------------------------------------------------- defect 2: a false reading
 async def test_a_broken_wire_in_auto_holds_the_pumps_and_stays_bad_until_it_is_repaired():
-    loop, plc, sink, clock = tank_loop()
+    loop, plc, _sink, clock = tank_loop()
     await auto(loop, plc, clock)
     v_before = plc.u.copy()
     t_fault = plc.time
@@ -159,7 +159,7 @@ async def test_an_operator_acknowledges_a_latched_measurement_by_register_and_co
 
 
 async def test_a_plausible_sensor_step_inside_the_rate_limit_is_caught_by_the_model():
-    loop, plc, sink, clock = tank_loop()
+    loop, plc, _sink, clock = tank_loop()
     await auto(loop, plc, clock)
     resets = loop.controller.estimator.resets
     updates = loop.controller.estimator.updates
@@ -191,7 +191,7 @@ async def test_the_valve_change_is_not_a_suspect_measurement():
 
 @pytest.mark.parametrize("value", [math.nan, math.inf, 1e-40, -3e-39])
 async def test_nan_inf_and_subnormal_readings_hold_and_write_nothing_from_them(value):
-    loop, plc, sink, clock = tank_loop()
+    loop, plc, _sink, clock = tank_loop()
     await auto(loop, plc, clock)
     v_before = plc.u.copy()
     t_fault = plc.time
@@ -276,7 +276,7 @@ async def test_auto_written_during_an_outage_is_refused_with_an_event_manual_is_
 
 # ------------------------------------------------------------ defect 5: stop = hand back
 async def test_stop_in_auto_hands_the_loop_back_and_leaves_the_pumps_as_they_are():
-    loop, plc, sink, clock = tank_loop()
+    loop, plc, _sink, clock = tank_loop()
     await auto(loop, plc, clock)
     pumps = plc.u.copy()
     await loop.shutdown()
@@ -286,7 +286,7 @@ async def test_stop_in_auto_hands_the_loop_back_and_leaves_the_pumps_as_they_are
 
 
 async def test_on_stop_keep_writes_nothing():
-    loop, plc, sink, clock = tank_loop(on_stop="keep")
+    loop, plc, _sink, clock = tank_loop(on_stop="keep")
     await auto(loop, plc, clock)
     n = len(plc.log)
     await loop.shutdown()
@@ -313,7 +313,7 @@ class _StrayCancel(asyncio.CancelledError):
     ],
 )
 async def test_no_exception_from_the_adapter_ends_the_loop(exc):
-    loop, plc, sink, clock = tank_loop()
+    loop, plc, _sink, clock = tank_loop()
     await auto(loop, plc, clock)
     plc.raise_on_read = exc
     stop = asyncio.Event()
@@ -333,7 +333,7 @@ async def test_no_exception_from_the_adapter_ends_the_loop(exc):
 
 
 async def test_a_genuine_cancellation_still_ends_the_loop():
-    loop, plc, sink, clock = tank_loop()
+    loop, _plc, _sink, _clock = tank_loop()
     task = asyncio.create_task(loop.run(asyncio.Event()))
     for _ in range(10):
         await asyncio.sleep(0)
@@ -349,7 +349,7 @@ async def test_the_supervisor_restarts_a_loop_whose_task_ended_and_says_so(endin
     sink = RecordingSink()
 
     def factory() -> ControlLoop:
-        loop, plc, _, clock = tank_loop()
+        loop, _plc, _, _clock = tank_loop()
         loop.sink = sink
         if len(made) < 2:
 
