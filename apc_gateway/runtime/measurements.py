@@ -16,7 +16,50 @@ from apc_gateway.fieldbus.base import Quality, Reading, SignalValue
 from .model_check import PredictionBand
 from .validation import MeasurementCheck, SignalValidator
 
-__all__ = ["Measurements"]
+__all__ = ["Measurements", "influential_inputs"]
+
+
+def influential_inputs(
+    config: LoopConfig, *, samples: int = 20, share: float = 0.1
+) -> list[tuple[int, ...]]:
+    """The inputs that move each output, by the prior model's step responses.
+
+    Input ``j`` moves output ``i`` when the prior's response of ``y_i`` to a unit step of
+    ``u_j``, after ``max(samples, 3 * horizon)`` samples, is at least ``share`` of the
+    largest response of ``y_i`` (scaled by the inputs' spans). A frozen check then
+    never blames a sensor for not following an input that does not drive it (the drone's
+    yaw does not answer the x command).
+
+    Returns
+    -------
+    list of tuple of int
+        Per output, the indexes of its influential inputs (never empty).
+    """
+    c = config.controller
+    A, B = np.asarray(c.prior.A, dtype=float), np.asarray(c.prior.B, dtype=float)
+    n, r, s = A.shape[0], A.shape[1], B.shape[2]
+    steps = max(samples, 3 * c.horizon)
+    spans = np.array([i.range[1] - i.range[0] for i in config.inputs], dtype=float)
+    y = np.zeros((steps + n, r, s))  # response of every output to a step of every input
+    for k in range(n, steps + n):
+        acc = sum(A[i] @ y[k - 1 - i] for i in range(n))
+        # an increments model sees the step once (du = 1 at the first sample), an
+        # absolute one sees u = 1 from then on
+        for i in range(B.shape[0]):
+            if c.offset == "delta":
+                if k - n == i:
+                    acc = acc + B[i]
+            elif k - n >= i:
+                acc = acc + B[i]
+        y[k] = acc
+    final = np.abs(y.sum(axis=0) if c.offset == "delta" else y[-1]) * spans
+    final = np.nan_to_num(final, nan=0.0, posinf=0.0, neginf=0.0)
+    out = []
+    for i in range(r):
+        top = final[i].max()
+        picked = tuple(int(j) for j in np.flatnonzero(final[i] >= share * top)) if top > 0 else ()
+        out.append(picked or tuple(range(s)))
+    return out
 
 
 class Measurements:
@@ -30,6 +73,7 @@ class Measurements:
     def __init__(self, config: LoopConfig) -> None:
         inputs = [i.name for i in config.inputs]
         self.names = tuple(o.name for o in config.outputs)
+        watched = influential_inputs(config)
         self.validators = [
             SignalValidator(
                 o.name,
@@ -40,14 +84,14 @@ class Measurements:
                     frozen_cycles=o.frozen_cycles,
                     frozen_input_travel=o.frozen_input_travel,
                     frozen_inputs=(
-                        None
+                        watched[k]
                         if o.frozen_inputs is None
                         else tuple(inputs.index(n) for n in o.frozen_inputs)
                     ),
                     frozen_after_s=o.frozen_after_s,
                 ),
             )
-            for o in config.outputs
+            for k, o in enumerate(config.outputs)
         ]
         self.band = PredictionBand(
             [o.model_check_band for o in config.outputs],

@@ -375,3 +375,12 @@ async def test_the_supervisor_restarts_a_loop_whose_task_ended_and_says_so(endin
     assert why in restarts[0]["message"]
     stop.set()
     await asyncio.wait_for(task, 5)
+
+
+def test_the_frozen_check_watches_the_inputs_that_drive_each_output():
+    from apc_gateway.runtime.measurements import influential_inputs
+
+    tank = load_loop_config(TANK)
+    drone = load_loop_config(ROOT / "configs" / "drone-modbus.toml")
+    assert influential_inputs(tank) == [(0, 1), (0, 1)]  # both pumps fill both tanks
+    assert influential_inputs(drone) == [(0,), (1,), (2,), (3,)]  # each axis its command
