@@ -29,7 +29,7 @@ from apc_gateway.fieldbus.base import FieldbusAdapter, FieldbusError, Quality, R
 from apc_gateway.telemetry.base import NullSink, TelemetrySink
 
 from .clock import Clock, MonotonicClock
-from .commands import AckCommand, CommandInbox, ModeCommand, SetpointCommand, SetpointOverrides
+from .commands import AckCommand, CommandInbox, ModeCommand, SetpointCommand
 from .controller_factory import build_controller
 from .fault_book import FaultBook
 from .guard import ends_task
@@ -40,6 +40,7 @@ from .modes import Mode, ModeMachine
 from .plan import SignalPlan
 from .reporting import snapshot, telemetry_record
 from .schedule import PeriodicSchedule
+from .setpoints import Setpoints
 
 __all__ = ["ControlLoop", "LoopStatus"]
 
@@ -132,8 +133,7 @@ class ControlLoop:
             {Mode[k]: v for k, v in config.mode.codes.items()}, self.event
         )
         self.persistence = LoopPersistence(self, state_path)
-        self._setpoints = np.array([o.setpoint_default for o in config.outputs])
-        self._sp_ranges = [o.setpoint_range or o.range for o in config.outputs]
+        self.setpoints = Setpoints(config, self.plan, self.faults, self.event, self.clock.now)
         self._u_ranges = [i.range for i in config.inputs]
         self._u_last: np.ndarray | None = None  # last input the plant was given by us
         self._safe = np.array([i.safe for i in config.inputs])
@@ -146,7 +146,6 @@ class ControlLoop:
         self.commands: CommandInbox | None = (
             CommandInbox.for_loop(config, self.event) if config.telemetry.commands.enabled else None
         )
-        self._sp_overrides = SetpointOverrides()
 
     @property
     def state_path(self) -> Path | None:
@@ -272,7 +271,8 @@ class ControlLoop:
         y, bad = self._validate(reading)
         good = not bad.any()
         self._handle_mode_register(reading, good)
-        self._read_setpoints(reading, writes)
+        self.setpoints.read_registers(reading, writes, st.mode != Mode.MONITOR)
+        st.ysp = self.setpoints.as_dict()
         changed, reason = self.modes.observe(inputs_good=good, comm_ok=True)
         if changed:
             self._set_mode(self.modes.mode, reason)
@@ -393,41 +393,6 @@ class ControlLoop:
         if mode is not None:
             self._set_mode(mode, reason)
 
-    def _read_setpoints(self, reading: Reading, writes: dict[str, float]) -> None:
-        for i, name in enumerate(self.plan.outputs):
-            sig = self.plan.setpoints.get(name)
-            if sig is None:
-                continue
-            sample = reading.get(sig)
-            lo, hi = self._sp_ranges[i]
-            v = sample.value
-            key = f"setpoint:{name}"
-            if sample.quality is Quality.GOOD and math.isfinite(v) and lo <= v <= hi:
-                # a command's setpoint holds until the register changes (runtime.commands)
-                if self._sp_overrides.register_in_charge(name, v) and v != self._setpoints[i]:
-                    old = float(self._setpoints[i])
-                    self._setpoints[i] = v
-                    _log.info("%s: setpoint %s %g -> %g (PLC register)", self.name, name, old, v)
-                    self.event(
-                        "setpoint_change",
-                        "info",
-                        f"setpoint {name} {old:g} -> {v:g} (PLC register)",
-                        {"output": name, "from": old, "to": v, "source": "register"},
-                    )
-                self.faults.clear(key)
-            else:
-                if key not in self.faults.active:
-                    text = (
-                        f"setpoint {name} = {v!r} refused (range [{lo:g}, {hi:g}]); "
-                        f"keeping {self._setpoints[i]:g}"
-                    )
-                    _log.warning("%s: %s", self.name, text)
-                    self.event("setpoint_refused", "warning", text, {"output": name, "value": v})
-                self.faults.active.setdefault(key, (f"setpoint {name} refused", self.clock.now()))
-                if self.status.mode != Mode.MONITOR:
-                    writes[sig] = float(self._setpoints[i])  # show the active setpoint
-        self.status.ysp = dict(zip(self.plan.outputs, self._setpoints.tolist(), strict=True))
-
     # --------------------------------------------- operator commands (runtime.commands)
     def _apply_commands(self) -> None:
         """Apply the commands accepted since the last cycle, oldest first."""
@@ -445,12 +410,8 @@ class ControlLoop:
                 else:
                     self.commands.not_applied(accepted, reason)
             elif isinstance(cmd, SetpointCommand):
-                old = float(self._setpoints[cmd.index])
-                self._setpoints[cmd.index] = cmd.value
-                self._sp_overrides.hold(cmd.output)
-                self.status.ysp[cmd.output] = cmd.value
-                text = f"setpoint {cmd.output} {old:g} -> {cmd.value:g}"
-                _log.info("%s: %s (command)", self.name, text)
+                text = self.setpoints.command(cmd.index, cmd.value)
+                self.status.ysp = self.setpoints.as_dict()
                 self.commands.applied(accepted, f"{text} (until its PLC register changes)")
             elif isinstance(cmd, AckCommand):
                 released = self.acknowledge(cmd.output, "command")
@@ -539,7 +500,7 @@ class ControlLoop:
         self._resync = max(0, self._resync - 1)
         try:
             if mode == Mode.AUTO:
-                u = ctrl.step(y, self._setpoints, adapt=adapt)
+                u = ctrl.step(y, self.setpoints.values, adapt=adapt)
                 self._stage(writes, u)
             elif mode == Mode.HOLD:
                 u = self._hold_value()
