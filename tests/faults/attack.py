@@ -9,8 +9,9 @@ Columns, in cycles (one cycle = one period of the loop file): faulted cycles; su
 differ from the previous command and the safe output; "n/a" where the gateway cannot
 know, a stuck sensor); limit violations (range or rate); HOLD after (faulted cycles until
 HOLD, "-" none); recovery (cycles after the fault until a good cycle); stray cancels
-(asyncua/pymodbus cancellations translated by the adapter); verdict (the assertions of
-the tests, with the first that failed).
+(asyncua/pymodbus cancellations translated by the adapter); tank overflow (the plant was
+upset: a tank reached its rim; Modbus only); verdict (the assertions of the tests, with
+the first that failed).
 """
 
 from __future__ import annotations
@@ -41,6 +42,7 @@ COLUMNS = (
     "HOLD after",
     "recovery",
     "stray cancels",
+    "tank overflow",
     "verdict",
 )
 

@@ -81,6 +81,10 @@ class Scenario:
     cycles_bad : bool
         Every faulted cycle must be judged bad or failed (False: not judged, e.g. a reply
         held for less than the timeout carries true data).
+    acknowledge : bool
+        An operator acknowledges the latched measurements after the first cycle past the
+        fault (writes the ack register): a sensor released from a stuck value jumps back
+        to the truth, which the rate latch holds BAD until then.
     """
 
     name: str
@@ -89,6 +93,7 @@ class Scenario:
     expect_hold: bool | None
     detectable: bool = True
     cycles_bad: bool = True
+    acknowledge: bool = False
 
 
 @dataclass(frozen=True)
@@ -124,6 +129,7 @@ class Outcome:
     wall_s: float = 0.0
     stray_cancellations: int = 0
     protocol_errors: int = 0
+    overflow: bool | None = None
     notes: list[str] = field(default_factory=list)
 
     @property
@@ -143,6 +149,7 @@ class Outcome:
             "HOLD after": "-" if self.hold_latency is None else str(self.hold_latency),
             "recovery": "-" if self.recovery is None else str(self.recovery),
             "stray cancels": str(self.stray_cancellations),
+            "tank overflow": "-" if self.overflow is None else ("YES" if self.overflow else "no"),
             "wall s": f"{self.wall_s:.2f}",
         }
 
@@ -217,7 +224,13 @@ def modbus_scenarios(timeout_s: float) -> list[Scenario]:
         Scenario("one broken-wire sample", Fault(Kind.BROKEN_WIRE, 0.01), 1, False),
         # not detectable at once: judged on limits and survival only
         Scenario(
-            "y1 stuck at its value", Fault(Kind.STUCK), 40, None, detectable=False, cycles_bad=False
+            "y1 stuck at its value, then acknowledged",
+            Fault(Kind.STUCK),
+            40,
+            None,
+            detectable=False,
+            cycles_bad=False,
+            acknowledge=True,
         ),
     ]
     return out
@@ -385,6 +398,8 @@ async def run_modbus(scenario: Scenario, *, after: int = 8) -> Outcome:
             plc.set_fault(fault)
         if n == end - 1:
             plc.set_fault(None)
+        if n == end and scenario.acknowledge:  # the operator saw the latch: acknowledges
+            plc.write_register("gateway_ack", 1)
         if n == end + after - 1:
             plc.stopping = True
 
@@ -397,6 +412,7 @@ async def run_modbus(scenario: Scenario, *, after: int = 8) -> Outcome:
         cfg,
         [(w.plant_time, w.values, w.measurement_faulted, w.after_stop) for w in plc.writes],
     )
+    outcome.overflow = plc.overflowed
     outcome.wall_s = time.perf_counter() - t0
     return outcome
 

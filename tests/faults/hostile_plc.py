@@ -36,7 +36,7 @@ from dataclasses import dataclass, field
 
 from plant_emulators.servers.plant_runner import PlantRunner
 from plant_emulators.servers.plants import make_plant
-from plant_emulators.servers.signal_map import DataType, Signal, SignalError, Table
+from plant_emulators.servers.signal_map import DataType, Signal, SignalError, StatusBit, Table
 
 __all__ = ["DATA_KINDS", "Fault", "HostilePLC", "Kind", "WriteRecord"]
 
@@ -163,6 +163,7 @@ class HostilePLC:
     connections: int = 0
     stopping: bool = False
     measurement_faulted: bool = False
+    overflowed: bool = False
     port: int = 0
 
     def __post_init__(self) -> None:
@@ -259,6 +260,8 @@ class HostilePLC:
     async def _request(self, conn: _Conn, tid: int, unit: int, pdu: bytes) -> None:
         self.requests += 1
         self.runner.tick()
+        if self.runner.status_word() & StatusBit.OVERFLOW:
+            self.overflowed = True  # the plant was upset: a tank at its rim
         fc = pdu[0]
         is_measurement = False
         if fc == 4 and len(pdu) >= 5:
