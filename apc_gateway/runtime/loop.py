@@ -485,9 +485,9 @@ class ControlLoop:
             else (self._u_last if self._u_last is not None else self._initial_inputs())
         )
         if bad.any():  # no step and no adaptation on bad data; the last output is held
-            if applied is not None:
+            if applied is not None and not self.measurements.any_frozen():
                 self._coast(y, bad, u_now)
-            else:
+            else:  # inputs unknown, or histories full of a stuck value: restart them later
                 self._gap = True
             if mode == Mode.HOLD:
                 u = self._hold_value()

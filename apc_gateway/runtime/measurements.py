@@ -153,6 +153,10 @@ class Measurements:
                 released.append(name)
         return released
 
+    def any_frozen(self) -> bool:
+        """Whether an output reads frozen now (the readings before it were the stuck value)."""
+        return any(v.frozen for v in self.validators)
+
     def latched(self) -> dict[str, str]:
         """Output name -> why it is latched, for the latched outputs."""
         return {n: v.latched for n, v in zip(self.names, self.validators, strict=True) if v.latched}

@@ -83,6 +83,8 @@ class SignalValidator:
         self._run_since = 0.0
         self._run_u0: np.ndarray | None = None
         self._run_travel = 0.0
+        self.frozen = False
+        """Whether the last reading was judged frozen (its recent history is the stuck value)."""
 
     @property
     def last_good(self) -> tuple[float, float] | None:
@@ -131,6 +133,7 @@ class SignalValidator:
             return SignalValue(v, Quality.BAD, f"{self.name}: subnormal value {v!r}")
         c = self.check
         frozen = self._frozen(v, t, inputs)
+        self.frozen = frozen is not None
         if not c.low <= v <= c.high:
             return SignalValue(
                 v, Quality.BAD, f"{self.name}: {v:g} outside the range [{c.low:g}, {c.high:g}]"

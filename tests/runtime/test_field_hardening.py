@@ -384,3 +384,15 @@ def test_the_frozen_check_watches_the_inputs_that_drive_each_output():
     drone = load_loop_config(ROOT / "configs" / "drone-modbus.toml")
     assert influential_inputs(tank) == [(0, 1), (0, 1)]  # both pumps fill both tanks
     assert influential_inputs(drone) == [(0,), (1,), (2,), (3,)]  # each axis its command
+
+
+async def test_a_stuck_sensor_that_comes_back_is_good_again_within_two_periods():
+    loop, plc, sink, clock = tank_loop()
+    await auto(loop, plc, clock)
+    plc.override["y1"] = plc.y[0]
+    plc.registers["y1:sp"] = 7.0
+    await run(loop, plc, clock, 40)
+    assert loop.status.quality["y1"] == "BAD"
+    plc.override.clear()  # the transmitter answers again: the level has moved meanwhile
+    await run(loop, plc, clock, 2)
+    assert loop.status.quality["y1"] == "GOOD", loop.status.latched
