@@ -387,7 +387,7 @@ def test_the_frozen_check_watches_the_inputs_that_drive_each_output():
 
 
 async def test_a_stuck_sensor_that_comes_back_is_good_again_within_two_periods():
-    loop, plc, sink, clock = tank_loop()
+    loop, plc, _sink, clock = tank_loop()
     await auto(loop, plc, clock)
     plc.override["y1"] = plc.y[0]
     plc.registers["y1:sp"] = 7.0
