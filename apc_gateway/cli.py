@@ -347,8 +347,10 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
 
 def _cmd_check(args: argparse.Namespace) -> int:
     from apc_gateway.config import ConfigError, load_loop_config
+    from apc_gateway.config.checks import conflicts, errors_for
 
     bad = False
+    loaded = []
     for path in args.files:
         try:
             cfg = load_loop_config(path)
@@ -359,17 +361,40 @@ def _cmd_check(args: argparse.Namespace) -> int:
             continue
         from apc_gateway.app import build_adapter
 
+        problems = errors_for(cfg, path=path)
         try:
             build_adapter(cfg, Path(path).parent)  # request plan and node ids; no connection
         except ValueError as exc:
+            problems.append(f"{path}: plant: {exc}")
+        if problems:
             bad = True
-            print(f"{path}: plant: {exc}", file=sys.stderr)
+            print("\n".join(problems), file=sys.stderr)
             continue
+        loaded.append((cfg, Path(path)))
         print(
             f"{path}: ok (loop {cfg.name!r}, {len(cfg.outputs)} outputs, {len(cfg.inputs)} "
             f"inputs, {cfg.plant.protocol}, period {cfg.period_s:g} s)"
         )
+        for line in _warnings(cfg, Path(path), 1.0, files=True):
+            print(line, file=sys.stderr)
+    for line in conflicts(loaded):
+        bad = True
+        print(line, file=sys.stderr)
     return 2 if bad else 0
+
+
+def _warnings(cfg: object, path: Path, speed: float, *, files: bool) -> list[str]:
+    """The risk warnings of a loop file; with ``files`` also its unusable secrets/certs."""
+    from apc_gateway.config.checks import warnings_for
+
+    lines = warnings_for(cfg, path=path, speed=speed)  # type: ignore[arg-type]
+    if files:  # run refuses to start on these; check only says so (files may be elsewhere)
+        from apc_gateway.certs import check_certificates
+        from apc_gateway.secrets import check_secrets
+
+        for problem in check_secrets(cfg, path.parent) + check_certificates(cfg, path.parent):  # type: ignore[arg-type]
+            lines.append(f"{path}: warning: {problem} (run refuses to start)")
+    return lines
 
 
 def _cmd_certs(args: argparse.Namespace) -> int:
@@ -443,11 +468,17 @@ def _cmd_run(args: argparse.Namespace) -> int:
         )
         return 2
     specs = [LoopSpec(c, Path(p)) for c, p in zip(configs, args.files, strict=True)]
-    problems = _preflight(specs)
+    from apc_gateway.config.checks import conflicts, errors_for
+
+    problems = [e for sp in specs for e in errors_for(sp.config, path=sp.path)]
+    problems += conflicts([(sp.config, sp.path) for sp in specs]) + _preflight(specs)
     if problems:
         for line in problems:
             print(line, file=sys.stderr)
         return 2
+    for spec in specs:  # legal but risky: logged at every start, judged at this --speed
+        for line in _warnings(spec.config, spec.path, args.speed, files=False):
+            logging.getLogger(__name__).warning("%s", line.replace(": warning: ", ": ", 1))
     health = ServiceHealth.from_environment(
         {c.name: c.period_s / args.speed for c in configs}, health_file=args.health_file
     )

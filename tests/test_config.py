@@ -41,7 +41,7 @@ def _broken(tmp_path: Path, old: str, new: str, name: str = "tank.toml") -> Path
             'offset = "integral"',
             "controller.offset: must be one of 'none', 'bias' or 'delta', got \"integral\"",
         ),
-        ("period_s = 1.0", "period_s = -1.0", "period_s: must be > 0, got -1.0"),
+        ("period_s = 1.0", "period_s = -1.0", "period_s: must be >= 0.001, got -1.0"),
         ("port = 5020", 'port = "x"', 'plant.port: must be a whole number, got "x"'),
         ("port = 5020", "port = 70000", "plant.port: must be <= 65535, got 70000"),
         ('name = "quadtank"', 'name = "tank 1"', "name: must start with a letter"),
@@ -70,7 +70,8 @@ def _broken(tmp_path: Path, old: str, new: str, name: str = "tank.toml") -> Path
         (
             "A = [[[1.80292, 0.0321], [0.01289, 1.79744]], ",
             "A = [[[1.80292, 0.0321, 1.0], [0.01289, 1.79744, 1.0]], ",
-            "controller.prior.A: must have shape (2, 2, 2)",
+            "controller.prior.A[0][0]: has 3 entries, need 2, one per output "
+            "(n x outputs x outputs = 2 x 2 x 2)",
         ),
     ],
 )

@@ -14,6 +14,8 @@ from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
+from .invariants import check_prior_shape, hard_problems
+
 __all__ = [
     "AdaptationConfig",
     "CommandsConfig",
@@ -35,6 +37,9 @@ __all__ = [
 ]
 
 _NAME = r"^[A-Za-z][A-Za-z0-9_-]{0,63}$"
+_ENDPOINT = r"^[a-z][a-z0-9+.-]*/\S+$"
+_OPCUA_ENDPOINT = r"^opc\.tcp://[^/\s]+(/\S*)?$"
+_ENV_NAME = r"^[A-Za-z_][A-Za-z0-9_]*$"
 
 
 class _Model(BaseModel):
@@ -43,6 +48,11 @@ class _Model(BaseModel):
 
 FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
 PositiveFloat = Annotated[float, Field(gt=0, allow_inf_nan=False)]
+NodeId = Annotated[str, Field(min_length=1, max_length=1024)]
+FilePath = Annotated[str, Field(min_length=1, max_length=4096)]
+Unit = Annotated[str, Field(max_length=32)]
+Seconds = Annotated[float, Field(gt=0, le=3600, allow_inf_nan=False)]
+Endpoint = Annotated[str, Field(pattern=_ENDPOINT, max_length=256)]
 
 
 class Register(_Model):
@@ -93,15 +103,15 @@ class OutputSignal(_Model):
 
     name: Annotated[str, Field(pattern=_NAME)]
     modbus: Register | None = None
-    node: str | None = None
+    node: NodeId | None = None
     range: tuple[FiniteFloat, FiniteFloat]
     max_rate: PositiveFloat | None = None
     frozen_cycles: Annotated[int, Field(ge=2)] | None = None
     setpoint_modbus: Register | None = None
-    setpoint_node: str | None = None
+    setpoint_node: NodeId | None = None
     setpoint_range: tuple[FiniteFloat, FiniteFloat] | None = None
     setpoint_default: FiniteFloat
-    unit: str = ""
+    unit: Unit = ""
 
     _range = field_validator("range", "setpoint_range")(
         lambda v: v if v is None else _check_range(v)
@@ -109,6 +119,14 @@ class OutputSignal(_Model):
 
     @model_validator(mode="after")
     def _setpoint_inside(self) -> OutputSignal:
+        if self.setpoint_range is not None:
+            (lo, hi), (rlo, rhi) = self.setpoint_range, self.range
+            if not rlo <= lo < hi <= rhi:
+                raise ValueError(
+                    f"setpoint_range: [{lo:g}, {hi:g}] must lie inside the measurement range "
+                    f"[{rlo:g}, {rhi:g}]: a setpoint outside it reads as a bad measurement "
+                    "once reached"
+                )
         lo, hi = self.setpoint_range or self.range
         if not lo <= self.setpoint_default <= hi:
             raise ValueError(f"setpoint_default {self.setpoint_default} is outside [{lo}, {hi}]")
@@ -120,15 +138,15 @@ class InputSignal(_Model):
 
     name: Annotated[str, Field(pattern=_NAME)]
     modbus: Register | None = None
-    node: str | None = None
+    node: NodeId | None = None
     applied_modbus: Register | None = None
-    applied_node: str | None = None
+    applied_node: NodeId | None = None
     range: tuple[FiniteFloat, FiniteFloat]
     rate_max: PositiveFloat | None = None
     safe: FiniteFloat
     shutdown: FiniteFloat | None = None
     initial: FiniteFloat | None = None
-    unit: str = ""
+    unit: Unit = ""
 
     _range = field_validator("range")(_check_range)
 
@@ -146,12 +164,12 @@ class ModbusPlant(_Model):
     """Connection to a Modbus TCP server (the PLC)."""
 
     protocol: Literal["modbus"]
-    host: Annotated[str, Field(min_length=1)]
+    host: Annotated[str, Field(min_length=1, max_length=253)]
     port: Annotated[int, Field(ge=1, le=65535)] = 502
     device_id: Annotated[int, Field(ge=0, le=255)] = 1
-    timeout_s: PositiveFloat = 0.5
-    reconnect_initial_s: PositiveFloat = 0.2
-    reconnect_max_s: PositiveFloat = 10.0
+    timeout_s: Seconds = 0.5
+    reconnect_initial_s: Seconds = 0.2
+    reconnect_max_s: Seconds = 10.0
     word_order: Literal["big", "little"] = "big"
     max_block: Annotated[int, Field(ge=1, le=125)] = 120
 
@@ -168,8 +186,8 @@ class SecretRef(_Model):
     Secrets never live in the loop file itself.
     """
 
-    file: Annotated[str, Field(min_length=1)] | None = None
-    env: Annotated[str, Field(pattern=r"^[A-Za-z_][A-Za-z0-9_]*$")] | None = None
+    file: FilePath | None = None
+    env: Annotated[str, Field(pattern=_ENV_NAME, max_length=256)] | None = None
 
     @model_validator(mode="after")
     def _one(self) -> SecretRef:
@@ -183,13 +201,13 @@ class OpcUaSecurity(_Model):
 
     policy: Literal["Basic256Sha256"] = "Basic256Sha256"
     mode: Literal["Sign", "SignAndEncrypt"] = "SignAndEncrypt"
-    certificate: Annotated[str, Field(min_length=1)]
+    certificate: FilePath
     private_key: SecretRef
-    server_certificate: Annotated[str, Field(min_length=1)] | None = None
-    trust_dir: Annotated[str, Field(min_length=1)] | None = None
-    username: Annotated[str, Field(min_length=1)] | None = None
+    server_certificate: FilePath | None = None
+    trust_dir: FilePath | None = None
+    username: Annotated[str, Field(min_length=1, max_length=256)] | None = None
     password: SecretRef | None = None
-    application_uri: Annotated[str, Field(min_length=1)] = "urn:apc-gateway:client"
+    application_uri: Annotated[str, Field(min_length=1, max_length=1024)] = "urn:apc-gateway:client"
 
     @model_validator(mode="after")
     def _trust(self) -> OpcUaSecurity:
@@ -206,11 +224,11 @@ class OpcUaPlant(_Model):
     """Connection to an OPC UA server (the PLC)."""
 
     protocol: Literal["opcua"]
-    endpoint: Annotated[str, Field(pattern=r"^opc\.tcp://[^/\s]+(/\S*)?$")]
-    namespace_uri: Annotated[str, Field(min_length=1)] | None = None
-    timeout_s: PositiveFloat = 1.0
-    reconnect_initial_s: PositiveFloat = 0.2
-    reconnect_max_s: PositiveFloat = 10.0
+    endpoint: Annotated[str, Field(pattern=_OPCUA_ENDPOINT, max_length=1024)]
+    namespace_uri: Annotated[str, Field(min_length=1, max_length=1024)] | None = None
+    timeout_s: Seconds = 1.0
+    reconnect_initial_s: Seconds = 0.2
+    reconnect_max_s: Seconds = 10.0
     security: OpcUaSecurity | None = None
     require_security: bool = False
 
@@ -227,16 +245,18 @@ class ModeConfig(_Model):
     """The PLC's mode register and the mode rules."""
 
     modbus: Register | None = None
-    node: str | None = None
-    codes: dict[Literal["MONITOR", "MANUAL", "AUTO", "HOLD"], Annotated[int, Field(ge=0)]] = {
+    node: NodeId | None = None
+    codes: dict[
+        Literal["MONITOR", "MANUAL", "AUTO", "HOLD"], Annotated[int, Field(ge=0, le=2**32 - 1)]
+    ] = {
         "MONITOR": 0,
         "MANUAL": 1,
         "AUTO": 2,
         "HOLD": 3,
     }
     initial: Literal["MONITOR", "MANUAL", "AUTO", "HOLD"] = "MONITOR"
-    bad_cycles_to_hold: Annotated[int, Field(ge=1)] = 3
-    bumpless_cycles: Annotated[int, Field(ge=1)] = 10
+    bad_cycles_to_hold: Annotated[int, Field(ge=1, le=1000)] = 3
+    bumpless_cycles: Annotated[int, Field(ge=1, le=100_000)] = 10
     hold_output: Literal["last", "safe"] = "last"
 
     @field_validator("codes")
@@ -248,12 +268,22 @@ class ModeConfig(_Model):
             raise ValueError("the four mode codes must differ")
         return v
 
+    @field_validator("initial")
+    @classmethod
+    def _not_auto(cls, v: str) -> str:
+        if v == "AUTO":
+            raise ValueError(
+                "must not be AUTO: AUTO starts on an operator's request (mode register or "
+                "command), never by itself after a (re)start"
+            )
+        return v
+
 
 class HeartbeatConfig(_Model):
     """The register the gateway increments every good cycle (PLC watchdog)."""
 
     modbus: Register | None = None
-    node: str | None = None
+    node: NodeId | None = None
     modulo: Annotated[int, Field(ge=2, le=65536)] = 65536
 
 
@@ -261,15 +291,19 @@ class DriverConfig(_Model):
     """Reference model of the driver block for one output (or all)."""
 
     kind: Literal["first_order", "second_order"] = "first_order"
-    tau_s: Annotated[float, Field(ge=0, allow_inf_nan=False)]
+    tau_s: Annotated[float, Field(ge=0, le=1e6, allow_inf_nan=False)]
     zeta: PositiveFloat = 1.0
+
+
+_Row = Annotated[list[FiniteFloat], Field(max_length=64)]
+_Matrices = Annotated[list[Annotated[list[_Row], Field(max_length=64)]], Field(max_length=10)]
 
 
 class PriorModel(_Model):
     """Prior ARX model: ``A`` (n, r, r) and ``B`` (m, r, s) as nested lists."""
 
-    A: list[list[list[FiniteFloat]]]
-    B: list[list[list[FiniteFloat]]]
+    A: _Matrices
+    B: _Matrices
 
 
 class AdaptationConfig(_Model):
@@ -277,11 +311,13 @@ class AdaptationConfig(_Model):
 
     enabled: bool = True
     forgetting: Annotated[float, Field(gt=0, le=1)] = 1.0
-    p0: PositiveFloat = 10.0
-    reset_threshold: PositiveFloat | list[PositiveFloat] | None = None
-    reset_holdoff: Annotated[int, Field(ge=0)] = 20
+    p0: Annotated[float, Field(gt=0, le=1e9, allow_inf_nan=False)] = 10.0
+    reset_threshold: (
+        PositiveFloat | Annotated[list[PositiveFloat], Field(min_length=1, max_length=64)] | None
+    ) = None
+    reset_holdoff: Annotated[int, Field(ge=0, le=1_000_000)] = 20
     reset_skip: Annotated[int, Field(ge=0, le=100)] | None = None
-    trace_max: PositiveFloat | None = None
+    trace_max: Annotated[float, Field(gt=0, le=1e15, allow_inf_nan=False)] | None = None
     dead_zone: Annotated[float, Field(ge=0, allow_inf_nan=False)] = 0.0
 
 
@@ -293,7 +329,7 @@ class ControllerConfig(_Model):
     horizon: Annotated[int, Field(ge=1, le=100)]
     offset: Literal["none", "bias", "delta"] = "delta"
     rcond_min: Annotated[float, Field(gt=0, lt=1)] = 1e-6
-    driver: DriverConfig | list[DriverConfig]
+    driver: DriverConfig | Annotated[list[DriverConfig], Field(min_length=1, max_length=64)]
     prior: PriorModel
     adaptation: AdaptationConfig = AdaptationConfig()
 
@@ -301,8 +337,8 @@ class ControllerConfig(_Model):
 class PersistenceConfig(_Model):
     """Where and how often the controller state is saved."""
 
-    path: Annotated[str, Field(min_length=1)] | None = None
-    every_cycles: Annotated[int, Field(ge=1)] = 60
+    path: FilePath | None = None
+    every_cycles: Annotated[int, Field(ge=1, le=10_000_000)] = 60
 
 
 class CommandsConfig(_Model):
@@ -326,12 +362,36 @@ class TelemetryConfig(_Model):
 
     enabled: bool = True
     mode: Literal["peer", "client"] = "peer"
-    connect: list[str] = []
-    listen: list[str] = ["tcp/127.0.0.1:7447"]
+    connect: Annotated[list[Endpoint], Field(max_length=16)] = []
+    listen: Annotated[list[Endpoint], Field(max_length=16)] = ["tcp/127.0.0.1:7447"]
     multicast_scouting: bool = False
     queue_size: Annotated[int, Field(ge=1, le=1_000_000)] = 1000
-    config_file: Annotated[str, Field(min_length=1)] | None = None
+    config_file: FilePath | None = None
     commands: CommandsConfig = CommandsConfig()
+
+    @model_validator(mode="after")
+    def _session(self) -> TelemetryConfig:
+        if not self.enabled:
+            return self
+        file_listen = self.config_file is not None and "listen" not in self.model_fields_set
+        if self.mode == "client" and self.listen and not file_listen:
+            raise ValueError("listen: a zenoh client does not listen: set listen = []")
+        if self.config_file is None:
+            if self.mode == "client" and not self.connect and not self.multicast_scouting:
+                raise ValueError("connect: a zenoh client needs at least one endpoint")
+            if not (self.connect or self.listen or self.multicast_scouting):
+                raise ValueError(
+                    "listen: a zenoh peer with no 'listen' or 'connect' endpoint and "
+                    "multicast scouting off can reach nobody"
+                )
+            for key in ("listen", "connect"):
+                for k, ep in enumerate(getattr(self, key)):
+                    if ep.startswith(("tls/", "quic/")):
+                        raise ValueError(
+                            f"{key}[{k}]: a {ep.split('/')[0]} endpoint needs certificates: "
+                            "give them in a telemetry.config_file"
+                        )
+        return self
 
 
 class LoopConfig(_Model):
@@ -339,7 +399,7 @@ class LoopConfig(_Model):
 
     name: Annotated[str, Field(pattern=_NAME)]
     site: Annotated[str, Field(pattern=_NAME)] = "site"
-    period_s: Annotated[float, Field(gt=0, le=3600, allow_inf_nan=False)]
+    period_s: Annotated[float, Field(ge=0.001, le=3600, allow_inf_nan=False)]
     plant: Annotated[ModbusPlant | OpcUaPlant, Field(discriminator="protocol")]
     outputs: Annotated[list[OutputSignal], Field(min_length=1, max_length=64)]
     inputs: Annotated[list[InputSignal], Field(min_length=1, max_length=64)]
@@ -359,8 +419,8 @@ class LoopConfig(_Model):
             )
         r, s = len(self.outputs), len(self.inputs)
         c = self.controller
-        _check_shape(c.prior.A, (c.n, r, r), "controller.prior.A")
-        _check_shape(c.prior.B, (c.m, r, s), "controller.prior.B")
+        check_prior_shape(c.prior.A, (c.n, r, r), "controller.prior.A", "n", "output")
+        check_prior_shape(c.prior.B, (c.m, r, s), "controller.prior.B", "m", "input")
         if isinstance(c.driver, list) and len(c.driver) != r:
             raise ValueError(f"controller.driver: give one driver or {r} (one per output)")
         thr = c.adaptation.reset_threshold
@@ -372,14 +432,10 @@ class LoopConfig(_Model):
             _check_modbus_points(self)
         else:
             _check_opcua_nodes(self)
+        problems = hard_problems(self)
+        if problems:
+            raise ValueError("\n".join(problems))  # the loader reports one line each
         return self
-
-
-def _check_shape(value: list, shape: tuple[int, int, int], where: str) -> None:
-    got = (len(value), len(value[0]) if value else 0, len(value[0][0]) if value and value[0] else 0)
-    ragged = any(len(row) != shape[1] or any(len(c) != shape[2] for c in row) for row in value)
-    if got != shape or ragged:
-        raise ValueError(f"{where}: must have shape {shape} (order, outputs, ...), got {got}")
 
 
 def _check_modbus_points(cfg: LoopConfig) -> None:

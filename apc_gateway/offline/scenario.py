@@ -34,7 +34,7 @@ from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from apc_gateway.config.loader import ConfigError, _describe, _key_path
+from apc_gateway.config.loader import ConfigError, validation_lines
 
 __all__ = ["Scenario", "ScenarioEvent", "load_scenario", "scenario_path"]
 
@@ -98,9 +98,4 @@ def load_scenario(name_or_path: str) -> Scenario:
     try:
         return Scenario.model_validate(data)
     except ValidationError as exc:
-        raise ConfigError(
-            [
-                f"{path}: {_key_path(tuple(e['loc']))}: {_describe(dict(e))}"
-                for e in exc.errors(include_url=False)
-            ]
-        ) from None
+        raise ConfigError([f"{path}: {line}" for line in validation_lines(exc, data)]) from None
