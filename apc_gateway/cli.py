@@ -348,6 +348,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
 def _cmd_check(args: argparse.Namespace) -> int:
     from apc_gateway.config import ConfigError, load_loop_config
     from apc_gateway.config.checks import conflicts, errors_for
+    from apc_gateway.config.loader import cut
 
     bad = False
     loaded = []
@@ -365,7 +366,7 @@ def _cmd_check(args: argparse.Namespace) -> int:
         try:
             build_adapter(cfg, Path(path).parent)  # request plan and node ids; no connection
         except ValueError as exc:
-            problems.append(f"{path}: plant: {exc}")
+            problems.append(f"{path}: plant: {cut(str(exc), 300)}")
         if problems:
             bad = True
             print("\n".join(problems), file=sys.stderr)
@@ -390,10 +391,11 @@ def _warnings(cfg: object, path: Path, speed: float, *, files: bool) -> list[str
     lines = warnings_for(cfg, path=path, speed=speed)  # type: ignore[arg-type]
     if files:  # run refuses to start on these; check only says so (files may be elsewhere)
         from apc_gateway.certs import check_certificates
+        from apc_gateway.config.loader import cut
         from apc_gateway.secrets import check_secrets
 
         for problem in check_secrets(cfg, path.parent) + check_certificates(cfg, path.parent):  # type: ignore[arg-type]
-            lines.append(f"{path}: warning: {problem} (run refuses to start)")
+            lines.append(f"{path}: warning: {cut(problem, 300)} (run refuses to start)")
     return lines
 
 

@@ -65,10 +65,10 @@ def _resolve(loc: tuple[int | str, ...], data: Any, kind: str) -> tuple[str, lis
             parts.append(f"[{item}]")
             cur = cur[item] if isinstance(cur, list) and 0 <= item < len(cur) else None
         elif isinstance(cur, dict) and item in cur:
-            parts.append(("." if parts else "") + item)
+            parts.append(("." if parts else "") + _key(item))
             cur = cur[item]
         elif (k == len(loc) - 1 and kind == "missing") or cur is None:
-            parts.append(("." if parts else "") + str(item))
+            parts.append(("." if parts else "") + _key(item))
             cur = None
         else:  # a label of pydantic's, not a key of the file
             branches.append((_join(parts), str(item), cur))
@@ -90,8 +90,27 @@ def _value_kind(value: Any) -> str:
 def _shown(value: Any) -> str:
     """A value as JSON; a string longer than :data:`MAX_SHOWN` is cut (original length)."""
     if isinstance(value, str) and len(value) > MAX_SHOWN:
-        return f"{json.dumps(value[:MAX_SHOWN])}... ({len(value)} characters)"
-    return cut(json.dumps(value, default=str))
+        head = _printable(json.dumps(value[:MAX_SHOWN], ensure_ascii=False))
+        return f"{head}... ({len(value)} characters)"
+    return cut(_printable(json.dumps(value, default=str, ensure_ascii=False)))
+
+
+def _printable(text: str) -> str:
+    """Escape what a terminal or a journal would not show as one line (NEL, U+2028, ...)."""
+    if text.isprintable():
+        return text
+    return "".join(
+        c if c.isprintable() else f"\\u{ord(c):04x}" if ord(c) < 0x10000 else f"\\U{ord(c):08x}"
+        for c in text
+    )
+
+
+def _key(name: object) -> str:
+    """A key as written in a path: bare when it is one, else quoted (and cut)."""
+    text = str(name)
+    if re.fullmatch(r"[A-Za-z0-9_-]+", text):
+        return text
+    return _shown(text)
 
 
 _LEADING_PATH = re.compile(r"^([A-Za-z_][\w]*(?:\[\d+\]|\.[A-Za-z_][\w]*)*): ")
@@ -244,7 +263,7 @@ def _too_deep(data: Any) -> str | None:
             return path or "(top level)"
         if isinstance(value, dict):
             stack.extend(
-                (v, f"{path}.{k}" if path else str(k), depth + 1) for k, v in value.items()
+                (v, f"{path}.{_key(k)}" if path else _key(k), depth + 1) for k, v in value.items()
             )
         elif isinstance(value, list):
             stack.extend((v, f"{path}[{i}]", depth + 1) for i, v in enumerate(value))

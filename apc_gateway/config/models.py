@@ -477,7 +477,7 @@ def _check_opcua_nodes(cfg: LoopConfig) -> None:
         if node in seen and not (
             where.endswith("applied_node") or seen[node].endswith("applied_node")
         ):
-            raise ValueError(f"{where}: node {node!r} is also {seen[node]}")
+            raise ValueError(f"{where}: node {node[:60]!r} is also {seen[node]}")
         seen.setdefault(node, where)
 
 
