@@ -15,7 +15,7 @@ Typical use::
 from .arx import ArxModel, incremental_to_absolute
 from .controller import ControllerDiagnostics, MimoApc, OffsetMode
 from .driver import DriverBlock, ReferenceModel
-from .errors import ControlError, DimensionError, MeasurementError, ParameterError
+from .errors import ControlError, DimensionError, MeasurementError, ParameterError, StateError
 from .identify import fit_arx
 from .law import LawFactor, LawStatus, factorize_law, solve_law
 from .limits import ActuatorLimits
@@ -42,6 +42,7 @@ __all__ = [
     "ParameterError",
     "PredictionCoefficients",
     "ReferenceModel",
+    "StateError",
     "factorize_law",
     "fit_arx",
     "iae",

@@ -43,9 +43,18 @@ from numpy.typing import ArrayLike
 from scipy.linalg import blas
 
 from ._checks import as_finite_vector, positive_int
+from ._state import (
+    MAX_SIGNAL,
+    check_predictions,
+    check_tree,
+    counter,
+    entry,
+    finite_array,
+    mapping,
+)
 from .arx import ArxModel
 from .driver import DriverBlock
-from .errors import DimensionError, ParameterError
+from .errors import DimensionError, ParameterError, StateError
 from .law import LawFactor, factorize_law
 from .limits import ActuatorLimits
 from .mrls import AdaptationEvent, AdaptationSettings, Mrls
@@ -533,31 +542,49 @@ class MimoApc:
         self._bumpless_total = 0
 
     def restore(self, state: Mapping[str, object]) -> None:
-        """Restore a state from :meth:`state`.
+        """Restore a state from :meth:`state`; nothing changes when it is refused.
+
+        Every value is checked first: the structure, the shapes, finite and bounded
+        numbers (:data:`~apc_gateway.control._state.MAX_SIGNAL`), whole non-negative
+        counters, the estimator's covariance (symmetric positive definite, trace within
+        ``trace_max``) and that the restored model predicts finite values over the horizon.
+        Fields this version does not know are checked generically and ignored.
 
         Raises
         ------
-        DimensionError
-            If the stored structure differs from this controller's.
+        StateError
+            The one error for any state that cannot be restored (it says what and where).
         """
-        if dict(state["structure"]) != self.structure():  # type: ignore[call-overload]
-            raise DimensionError(
-                f"stored controller structure {state['structure']} differs from {self.structure()}"
+        st = mapping(state, "state")
+        check_tree(st)
+        stored = entry(st, "structure", "state")
+        if not isinstance(stored, Mapping) or dict(stored) != self.structure():
+            raise StateError(
+                f"stored controller structure {str(stored)[:200]} differs from {self.structure()}"
             )
         arrays = {
-            key: np.array(state[key], dtype=float) for key in ("x", "driver_y", "driver_sp", "u")
+            key: finite_array(
+                entry(st, key, "state"), getattr(self, "_" + key).shape, f"state.{key}", MAX_SIGNAL
+            )
+            for key in ("x", "driver_y", "driver_sp", "u")
         }
+        estimator = self._mrls.validate_state(entry(st, "estimator", "state"), "state.estimator")
+        check_predictions(
+            HorizonPredictor(self.r, self.s, self._na, self._ma, self.horizon, bias=self._bias),
+            estimator["theta"],  # type: ignore[arg-type]
+            self._expand if self.offset == "delta" else None,
+        )
+        sample = counter(entry(st, "sample", "state"), "state.sample")
+        bump = mapping(st.get("bumpless") or {}, "state.bumpless")
+        total = counter(bump.get("total", 0), "state.bumpless.total", 10**6)
+        left = counter(bump.get("left", 0), "state.bumpless.left", total)
+        offset = bump.get("offset")
+        if offset is not None:
+            offset = finite_array(offset, (self.s,), "state.bumpless.offset", MAX_SIGNAL)
+        self._mrls._apply(estimator)
         for key, arr in arrays.items():
-            current = getattr(self, "_" + key)
-            if arr.shape != current.shape or not np.isfinite(arr).all():
-                raise DimensionError(f"stored {key} has shape {arr.shape}, need {current.shape}")
-        self._mrls.restore(state["estimator"])  # type: ignore[arg-type]
-        for key, arr in arrays.items():
-            setattr(self, "_" + key, arr)
-        self._sample = int(state["sample"])  # type: ignore[call-overload]
-        bump = state.get("bumpless") or {}
-        self._bumpless_total = int(bump.get("total", 0))  # type: ignore[union-attr]
-        self._bumpless_left = int(bump.get("left", 0))  # type: ignore[union-attr]
-        offset = bump.get("offset")  # type: ignore[union-attr]
-        self._bumpless_offset = None if offset is None else np.array(offset, dtype=float)
+            setattr(self, "_" + key, np.ascontiguousarray(arr))
+        self._sample = sample
+        self._bumpless_total, self._bumpless_left = total, left
+        self._bumpless_offset = offset
         self._refresh_model()

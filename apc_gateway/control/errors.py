@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-__all__ = ["ControlError", "DimensionError", "MeasurementError", "ParameterError"]
+__all__ = ["ControlError", "DimensionError", "MeasurementError", "ParameterError", "StateError"]
 
 
 class ControlError(Exception):
@@ -19,3 +19,7 @@ class ParameterError(ControlError, ValueError):
 
 class MeasurementError(ControlError, ValueError):
     """A measurement or setpoint is not a finite number; the controller state is unchanged."""
+
+
+class StateError(ControlError, ValueError):
+    """A stored state cannot be restored (damaged, hostile or of another structure)."""

@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
+from collections.abc import Mapping
 from dataclasses import dataclass
 
 import numpy as np
@@ -44,7 +45,8 @@ from numpy.typing import ArrayLike
 from scipy.linalg import blas, lapack
 
 from ._checks import broadcast_vector, positive_int
-from .errors import DimensionError, ParameterError
+from ._state import MAX_SIGNAL, check_tree, counter, entry, finite_array, flag, mapping
+from .errors import DimensionError, ParameterError, StateError
 
 __all__ = ["AdaptationEvent", "AdaptationSettings", "Mrls"]
 
@@ -336,27 +338,58 @@ class Mrls:
             "skip_left": max(self._no_fit_until - self.samples, 0),
         }
 
-    def restore(self, state: dict[str, np.ndarray | int | float | bool]) -> None:
-        """Restore a state produced by :meth:`state` (shapes must match)."""
-        theta = np.array(state["theta"], dtype=float, order="F")
-        P = np.array(state["P"], dtype=float, order="F")
-        if theta.shape != self.theta.shape or P.shape != (self.d, self.d):
-            raise DimensionError(
-                f"stored state has theta {theta.shape} and P {P.shape}, the estimator needs "
-                f"{self.theta.shape} and {(self.d, self.d)}"
-            )
-        if not (np.isfinite(theta).all() and np.isfinite(P).all()):
-            raise ParameterError("stored estimator state is not finite")
+    def restore(self, state: Mapping[str, object]) -> None:
+        """Restore a state produced by :meth:`state`; nothing changes when it is refused.
+
+        Raises
+        ------
+        StateError
+            Wrong shapes or types, non-finite or oversized values, a covariance that is
+            not symmetric positive definite or whose trace exceeds ``trace_max``, negative
+            or absurd counters.
+        """
+        self._apply(self.validate_state(state))
+
+    def validate_state(self, state: object, where: str = "estimator") -> dict[str, object]:
+        """Check a stored estimator state; return the values :meth:`restore` applies.
+
+        ``where`` names the state in messages.
+
+        Raises
+        ------
+        StateError
+            As :meth:`restore`.
+        """
+        st = mapping(state, where)
+        check_tree(st, where)
+        theta = finite_array(
+            entry(st, "theta", where), self.theta.shape, f"{where}.theta", MAX_SIGNAL
+        )
+        P = finite_array(entry(st, "P", where), (self.d, self.d), f"{where}.P", self.trace_max)
         if not np.allclose(P, P.T, rtol=1e-9, atol=0.0) or not _positive_definite(P):
-            raise ParameterError("stored covariance is not symmetric positive definite")
-        self.theta[:] = theta
+            raise StateError(f"{where}.P: not symmetric positive definite")
+        trace = float(np.trace(P))
+        if trace > self.trace_max * (1.0 + 1e-9):
+            raise StateError(f"{where}.P: trace {trace:.6g} exceeds trace_max {self.trace_max:.6g}")
+        out: dict[str, object] = {"theta": theta, "P": P}
+        for key in ("samples", "updates", "resets", "trace_bound_count"):
+            out[key] = counter(entry(st, key, where), f"{where}.{key}")
+        out["samples_since_reset"] = counter(
+            st.get("samples_since_reset", 10**9), f"{where}.samples_since_reset"
+        )
+        out["trace_bounded"] = flag(st.get("trace_bounded", False), f"{where}.trace_bounded")
+        out["skip_left"] = counter(st.get("skip_left", 0), f"{where}.skip_left", 10**6)
+        return out
+
+    def _apply(self, v: dict[str, object]) -> None:
+        P = v["P"]
+        self.theta[:] = v["theta"]
         self._Q = P
         self._sigma = 1.0
-        self._trace_q = float(np.trace(P))
+        self._trace_q = float(np.trace(P))  # type: ignore[call-overload]
         for key in ("samples", "updates", "resets", "trace_bound_count"):
-            setattr(self, key, int(state[key]))  # type: ignore[arg-type]
-        gap = int(state.get("samples_since_reset", 10**9))  # type: ignore[call-overload]
-        self._last_reset = self.samples - max(gap, 0)
-        self.trace_bounded = bool(state.get("trace_bounded", False))
-        skip_left = int(state.get("skip_left", 0))  # type: ignore[call-overload]
-        self._no_fit_until = self.samples + max(skip_left, 0) if skip_left > 0 else -(10**9)
+            setattr(self, key, v[key])
+        self._last_reset = self.samples - v["samples_since_reset"]  # type: ignore[operator]
+        self.trace_bounded = bool(v["trace_bounded"])
+        skip_left = int(v["skip_left"])  # type: ignore[call-overload]
+        self._no_fit_until = self.samples + skip_left if skip_left > 0 else -(10**9)

@@ -7,7 +7,7 @@ never a concrete adapter (import contract in pyproject.toml).
 from .clock import Clock, ManualClock, MonotonicClock
 from .loop import ControlLoop, LoopStatus
 from .modes import Mode, ModeMachine
-from .persistence import StateFileError, load_state, save_state
+from .persistence import StateFileError, load_state, remove_stale_temp_files, save_state
 from .plan import SignalPlan
 from .schedule import PeriodicSchedule
 from .validation import MeasurementCheck, SignalValidator
@@ -26,5 +26,6 @@ __all__ = [
     "SignalValidator",
     "StateFileError",
     "load_state",
+    "remove_stale_temp_files",
     "save_state",
 ]

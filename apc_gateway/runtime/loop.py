@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from apc_gateway.config.models import LoopConfig
-from apc_gateway.control import DimensionError, MimoApc
+from apc_gateway.control import MimoApc
 from apc_gateway.control.errors import ControlError
 from apc_gateway.fieldbus.base import FieldbusAdapter, FieldbusError, Quality, Reading
 from apc_gateway.telemetry.base import NullSink, TelemetrySink
@@ -30,7 +30,7 @@ from .clock import Clock, MonotonicClock
 from .commands import CommandInbox, ModeCommand, SetpointCommand, SetpointOverrides
 from .controller_factory import build_controller
 from .modes import Mode, ModeMachine
-from .persistence import StateFileError, load_state, save_state
+from .persistence import load_state, remove_stale_temp_files, save_state
 from .plan import SignalPlan
 from .schedule import PeriodicSchedule
 from .validation import MeasurementCheck, SignalValidator
@@ -600,26 +600,21 @@ class ControlLoop:
         try:
             await asyncio.to_thread(save_state, self.state_path, self.name, doc)
             self.faults.clear("persist")
-        except OSError as exc:
+        except Exception as exc:  # OSError, StateFileError, a defect: a fault, never silent
             self.faults.raise_("persist", f"cannot save state to {self.state_path}: {exc}")
 
     def _warm_start(self, y: np.ndarray, u_now: np.ndarray) -> None:
         if self.state_path is None or self.controller is None:
             return
+        for stale in remove_stale_temp_files(self.state_path):
+            _log.info("%s: removed %s (left by a save that did not finish)", self.name, stale)
         try:
             doc = load_state(self.state_path, self.name)
-            self.controller.restore(doc["controller"])
+            self.controller.restore(doc.get("controller"))
         except FileNotFoundError:
             _log.info("%s: no saved state at %s: cold start", self.name, self.state_path)
             return
-        except (
-            StateFileError,
-            DimensionError,
-            ControlError,
-            KeyError,
-            TypeError,
-            ValueError,
-        ) as exc:
+        except Exception as exc:  # StateFileError, StateError; a defect: no half-restored state
             _log.warning("%s: ignoring saved state (%s): cold start", self.name, exc)
             self.event("state_ignored", "warning", f"saved state ignored: {exc}", {})
             self.controller = build_controller(self.config, y, u_now)
@@ -646,7 +641,7 @@ class ControlLoop:
         if doc is not None and self.state_path is not None:
             try:
                 await asyncio.to_thread(save_state, self.state_path, self.name, doc)
-            except OSError as exc:
+            except Exception as exc:  # OSError, StateFileError: logged, the stop goes on
                 _log.error("%s: cannot save state to %s: %s", self.name, self.state_path, exc)
         with contextlib.suppress(FieldbusError):
             await self.adapter.close()

@@ -12,6 +12,7 @@ from apc_gateway.control import (
     DriverBlock,
     MeasurementError,
     MimoApc,
+    StateError,
     overshoot,
 )
 from plant_emulators.models import DRONE_SAMPLE_TIME, DroneModel, paper_drone_arx
@@ -227,7 +228,7 @@ def test_restore_refuses_another_structure():
     ctrl = _drone_controller()
     state = dict(ctrl.state())
     state["structure"] = {**state["structure"], "horizon": 5}
-    with pytest.raises(DimensionError, match="stored controller structure"):
+    with pytest.raises(StateError, match="stored controller structure"):
         ctrl.restore(state)
 
 
