@@ -480,7 +480,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         return 2
     for spec in specs:  # legal but risky: logged at every start, judged at this --speed
         for line in _warnings(spec.config, spec.path, args.speed, files=False):
-            logging.getLogger(__name__).warning("%s", line.replace(": warning: ", ": ", 1))
+            logging.getLogger("apc_gateway.cli").warning("%s", line.replace(": warning: ", ": ", 1))
     health = ServiceHealth.from_environment(
         {c.name: c.period_s / args.speed for c in configs}, health_file=args.health_file
     )
