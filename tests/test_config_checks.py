@@ -32,7 +32,6 @@ applied_modbus = { table = "input", address = 10, type = "float32" }
 range = [0.0, 10.0]
 rate_max = 1.0
 safe = 0.0
-shutdown = 0.0
 initial = 2.5
 """
 A_TANK = (

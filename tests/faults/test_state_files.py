@@ -315,7 +315,8 @@ class Plc:
         wiggle = 1e-3 * np.sin(self.t)
         values = {
             n: SignalValue(
-                self.values[n] + (wiggle if n in self.plan.outputs else 0.0), Quality.GOOD
+                self.values.get(n, 0.0) + (wiggle if n in self.plan.outputs else 0.0),
+                Quality.GOOD,
             )
             for n in self.plan.reads
         }
@@ -364,7 +365,7 @@ async def test_the_loop_ignores_a_hostile_file_with_one_warning_and_starts_cold(
     assert "internal" not in loop.faults.active
     if case == "fifo":
         path.unlink()
-    await loop._save(loop._state_doc())  # the next save replaces the hostile file
+    await loop.persistence.final_save()  # the next save replaces the hostile file
     assert "persist" not in loop.faults.active
     assert load_state(path, LOOP)["controller"]["sample"] == 5
 
@@ -376,7 +377,7 @@ async def test_a_directory_as_state_path_cold_starts_and_a_failed_save_is_a_faul
     with caplog.at_level(logging.WARNING):
         await loop.cycle()
     assert [e["kind"] for e in sink.events] == ["state_ignored"]
-    await loop._save(loop._state_doc())
+    await loop.persistence.final_save()
     assert loop.faults.active["persist"][0].startswith(f"cannot save state to {path}: ")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["quadtank.json"]  # no temp file
 
@@ -397,11 +398,13 @@ async def test_a_save_that_raises_anything_is_a_fault_not_a_dead_task(tmp_path):
     path = tmp_path / "quadtank.json"
     loop, _ = _loop(path)
     await loop.cycle()
-    doc = loop._state_doc()
-    doc["controller"]["bumpless"]["offset"] = np.array([np.nan, 0.0])  # the old failure
-    await loop._save(doc)
+    ctrl = loop.controller
+    assert ctrl is not None
+    ctrl._bumpless_offset = np.array([np.nan, 0.0])  # how the old failure started
+    await loop.persistence.final_save()
     assert "Out of range float values" in loop.faults.active["persist"][0]
-    await loop._save(loop._state_doc())
+    ctrl._bumpless_offset = None
+    await loop.persistence.final_save()
     assert "persist" not in loop.faults.active
     assert load_state(path, LOOP)["controller"]["sample"] == 1
 
@@ -427,15 +430,15 @@ def test_stale_temp_files_of_crashed_saves_are_removed(tmp_path):
     assert remove_stale_temp_files(tmp_path / "missing" / "x.json") == []
 
 
-async def test_the_loop_removes_stale_temp_files_at_its_first_good_cycle(tmp_path, caplog):
+def test_the_loop_removes_stale_temp_files_before_it_starts(tmp_path, caplog):
     path = tmp_path / "quadtank.json"
     stale = tmp_path / ".quadtank.json.zz99zz99.tmp"
     stale.write_text('{"format"')
     loop, _ = _loop(path)
-    with caplog.at_level(logging.INFO, logger="apc_gateway.runtime.loop"):
-        await loop.cycle()
+    with caplog.at_level(logging.INFO):
+        loop.persistence.prepare()  # what run() does first
     assert not stale.exists()
-    assert f"quadtank: removed {stale} (left by a save that did not finish)" in caplog.messages
+    assert caplog.messages == [f"quadtank: removed {stale} left by an interrupted save"]
 
 
 def test_fifo_reads_never_block(tmp_path):
