@@ -19,6 +19,7 @@ CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 TANK = "quadtank-modbus.toml"
 TANK_OPCUA = "quadtank-opcua.toml"
 ERROR, WARNING = "error", "warning"
+ACK = 'modbus = { table = "holding", address = 110, type = "uint16" }'
 
 HB = 'modbus = { table = "holding", address = 101, type = "uint16" }'
 MODE = 'modbus = { table = "holding", address = 100, type = "uint16" }'
@@ -935,6 +936,104 @@ CASES = [
             )
         ],
         id="more_outputs_than_inputs",
+    ),
+    pytest.param(
+        TANK,
+        [('on_stop = "MANUAL"', 'on_stop = "keep"')],
+        WARNING,
+        [
+            (
+                "mode.on_stop: keep leaves the mode register at the last mode (AUTO) after a "
+                "stop: the PLC's heartbeat watchdog is then its only guard"
+            )
+        ],
+        id="on_stop_keep",
+    ),
+    pytest.param(
+        TANK,
+        [("safe = 0.0\ninitial = 2.5", "safe = 0.0\nshutdown = 0.0\ninitial = 2.5")],
+        WARNING,
+        [
+            (
+                "inputs[0].shutdown: every stop of the service (a restart, an update) writes v1 "
+                "= 0 when the loop was in AUTO or HOLD; leave it out to hand the output back as "
+                "it is"
+            )
+        ],
+        id="shutdown_pump_off",
+    ),
+    pytest.param(
+        TANK,
+        [(ACK, 'modbus = { table = "holding", address = 110, type = "uint16", offset = 5.0 }')],
+        ERROR,
+        [
+            (
+                "ack.modbus: the gateway clears the acknowledgement by writing 0 (needs raw "
+                "-5..-5 with scale 1, offset 5; a uint16 holds 0..65535): that write would fail, "
+                "commands included"
+            )
+        ],
+        id="ack_offset_misfit",
+    ),
+    pytest.param(
+        TANK,
+        [
+            (
+                "frozen_input_travel = 0.05    # 5 % of its span (a steady plant is never frozen)",
+                "frozen_after_s = 10.0",
+            )
+        ],
+        WARNING,
+        [
+            (
+                "outputs[0].frozen_after_s: 10 s: a steady, filtered or quantised sensor reads "
+                "constant for longer; the loop would call it frozen"
+            )
+        ],
+        id="frozen_after_short",
+    ),
+    pytest.param(
+        TANK,
+        [("frozen_input_travel = 0.05 ", "frozen_input_travel = 1e-6 ")],
+        WARNING,
+        [
+            (
+                "outputs[0].frozen_input_travel: 1e-06 of a span: an input move this small may "
+                "not change a quantised reading at all"
+            )
+        ],
+        id="frozen_travel_tiny",
+    ),
+    pytest.param(
+        TANK,
+        [("frozen_input_travel = 0.05 ", "frozen_inputs = []\nfrozen_input_travel = 0.05 ")],
+        WARNING,
+        ["outputs[0].frozen_inputs: empty: the input-travel check never judges"],
+        id="frozen_inputs_empty",
+    ),
+    pytest.param(
+        TANK,
+        [("max_rate = 2.0", "max_rate = 2.0\nmodel_check = false")],
+        WARNING,
+        [
+            (
+                "outputs[0].model_check: off: a sensor that fails to a plausible value is only "
+                "caught by its rate limit"
+            )
+        ],
+        id="model_check_off",
+    ),
+    pytest.param(
+        TANK,
+        [("max_rate = 2.0", "max_rate = 2.0\nmodel_check_floor = 50.0")],
+        WARNING,
+        [
+            (
+                "outputs[0].model_check_floor: 50 is not below the range span: the model check "
+                "never triggers"
+            )
+        ],
+        id="model_check_floor_huge",
     ),
 ]
 

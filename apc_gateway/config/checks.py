@@ -1,7 +1,4 @@
-"""Risk analysis of valid loop files: warnings, and errors that need more than one file.
-
-Warnings are for what is legal but risky; the errors here need the loop file's location or
-the other loop files of a service.
+"""Risk analysis of valid loop files: what is legal but risky, as warnings.
 
 ``apc-gateway check`` prints the warnings to stderr and still exits 0; ``run`` logs them at
 start, with the wall period of its ``--speed``. Each line names the file, the key and why::
@@ -9,14 +6,15 @@ start, with the wall period of its ``--speed``. Each line names the file, the ke
     configs/tank.toml: warning: plant.timeout_s: 0.25 s is longer than the period ...
 
 What cannot work at all is refused by the models themselves
-(:mod:`apc_gateway.config.invariants`).
+(:mod:`apc_gateway.config.invariants`); what cannot work in its place (beside the files
+it names, with the other loop files of a service) by :mod:`apc_gateway.config.placement`,
+whose :func:`errors_for` and :func:`conflicts` this module re-exports.
 """
 
 from __future__ import annotations
 
 import math
 import re
-from collections.abc import Sequence
 from pathlib import Path, PurePath
 
 import numpy as np
@@ -25,8 +23,9 @@ from apc_gateway.control import ControlError, LawStatus
 
 from .invariants import _an, exposed_endpoints, parameter_count, prior_analysis
 from .models import LoopConfig, Register
+from .placement import conflicts, errors_for
 
-__all__ = ["conflicts", "errors_for", "warnings_for"]
+__all__ = ["conflicts", "errors_for", "warnings_for"]  # the last two from .placement
 
 _MIN_STEPS = 100  # an integer register should resolve a range in at least this many steps
 _INTEGER_TYPES = ("int16", "uint16", "int32", "uint32")
@@ -108,6 +107,7 @@ def _signals(cfg: LoopConfig) -> list[str]:
         if modbus and o.setpoint_modbus is not None:
             slo, shi = o.setpoint_range or o.range
             out.append(_resolution(o.setpoint_modbus, slo, shi, f"outputs[{i}].setpoint_modbus"))
+        out += _sensor_checks(cfg, i)
         if o.max_rate is not None and o.max_rate * cfg.period_s < 1e-3 * (hi - lo):
             step = o.max_rate * cfg.period_s
             out.append(
@@ -121,6 +121,12 @@ def _signals(cfg: LoopConfig) -> list[str]:
             out.append(
                 (_resolution(inp.modbus, lo, hi, f"inputs[{i}].modbus") or "")
                 + (": the command moves in jumps" if inp.modbus.type in _INTEGER_TYPES else "")
+            )
+        if inp.shutdown is not None:
+            out.append(
+                f"inputs[{i}].shutdown: every stop of the service (a restart, an update) "
+                f"writes {inp.name} = {inp.shutdown:g} when the loop was in AUTO or HOLD; "
+                "leave it out to hand the output back as it is"
             )
         if inp.rate_max is not None and (hi - lo) / inp.rate_max > 3600:
             out.append(
@@ -150,6 +156,11 @@ def _signals(cfg: LoopConfig) -> list[str]:
             f"mode: no mode register and no commands: no operator can request AUTO; the "
             f"loop stays in {cfg.mode.initial}"
         )
+    if cfg.mode.on_stop == "keep" and has_mode:
+        out.append(
+            "mode.on_stop: keep leaves the mode register at the last mode (AUTO) after a "
+            "stop: the PLC's heartbeat watchdog is then its only guard"
+        )
     if cfg.mode.initial == "HOLD":
         safe = ", ".join(f"{i.name} = {i.safe:g}" for i in cfg.inputs)
         out.append(
@@ -163,6 +174,35 @@ def _signals(cfg: LoopConfig) -> list[str]:
             "law makes a least-squares compromise"
         )
     return [line for line in out if line and not line.startswith(":")]
+
+
+def _sensor_checks(cfg: LoopConfig, i: int) -> list[str]:
+    """The frozen and model checks of ``outputs[i]``: off, or set to trip on a healthy plant."""
+    o, out = cfg.outputs[i], []
+    span = o.range[1] - o.range[0]
+    if o.frozen_after_s is not None and o.frozen_after_s < 60:
+        out.append(
+            f"outputs[{i}].frozen_after_s: {o.frozen_after_s:g} s: a steady, filtered or "
+            "quantised sensor reads constant for longer; the loop would call it frozen"
+        )
+    if o.frozen_input_travel is not None and o.frozen_input_travel < 0.01:
+        out.append(
+            f"outputs[{i}].frozen_input_travel: {o.frozen_input_travel:g} of a span: an input "
+            "move this small may not change a quantised reading at all"
+        )
+    if o.frozen_inputs == []:
+        out.append(f"outputs[{i}].frozen_inputs: empty: the input-travel check never judges")
+    if not o.model_check:
+        out.append(
+            f"outputs[{i}].model_check: off: a sensor that fails to a plausible value is "
+            "only caught by its rate limit"
+        )
+    elif o.model_check_floor is not None and o.model_check_floor >= span:
+        out.append(
+            f"outputs[{i}].model_check_floor: {o.model_check_floor:g} is not below the range "
+            "span: the model check never triggers"
+        )
+    return out
 
 
 def _controller(cfg: LoopConfig) -> list[str]:
@@ -318,148 +358,3 @@ def warnings_for(
     )
     prefix = f"{path}: " if path is not None else ""
     return [f"{prefix}warning: {line}" for line in lines]
-
-
-def _has_access_control(text: str) -> bool:
-    """Whether a Zenoh JSON5 configuration turns on access control or mutual TLS."""
-    body = re.sub(r"//[^\n]*|/\*.*?\*/", "", text, flags=re.DOTALL)
-    if re.search(r"enable_mtls\s*:\s*true", body):
-        return True
-    m = re.search(r"access_control\s*:\s*\{", body)
-    if m is None:
-        return False
-    depth, i = 1, m.end()
-    while i < len(body) and depth:
-        depth += {"{": 1, "}": -1}.get(body[i], 0)
-        i += 1
-    section = body[m.end() : i]
-    return re.search(r"(?<![\w])enabled\s*:\s*true", section) is not None
-
-
-def errors_for(cfg: LoopConfig, *, path: str | Path) -> list[str]:
-    """Problems that need the loop file's location: files it names, its own path.
-
-    Parameters
-    ----------
-    cfg : LoopConfig
-    path : str or Path
-        The loop file (relative files in it are resolved against its directory).
-
-    Returns
-    -------
-    list of str
-        ``"path: key.path: why"`` lines; any line means the file cannot run.
-    """
-    p = Path(path)
-    out: list[str] = []
-    state = cfg.persistence.path
-    if state is not None:
-        target = Path(state) if Path(state).is_absolute() else p.parent / state
-        if target.resolve() == p.resolve():
-            out.append(
-                f"{p}: persistence.path: is the loop file itself: the first save would "
-                "overwrite it with the controller state"
-            )
-    t = cfg.telemetry
-    if t.enabled and t.commands.enabled and t.config_file is not None and exposed_endpoints(cfg):
-        file = Path(t.config_file)
-        file = file if file.is_absolute() else p.parent / file
-        try:
-            text = file.read_text(encoding="utf-8", errors="replace")[: 1 << 20]
-        except OSError:
-            text = None  # the session will not open: run reports it
-        if text is not None and not _has_access_control(text):
-            out.append(
-                f"{p}: telemetry.config_file: {str(file)[:80]} turns on neither "
-                "access_control nor enable_mtls, and commands are enabled on "
-                f"{', '.join(exposed_endpoints(cfg))}: anyone who reaches them could "
-                "command the loop"
-            )
-    return out
-
-
-def _written(cfg: LoopConfig) -> list[tuple[str, tuple]]:
-    """(key path, location) of everything a loop writes: registers or node ids."""
-    out: list[tuple[str, tuple]] = []
-    if cfg.plant.protocol == "modbus":
-        p = cfg.plant
-        plc = ("modbus", p.host, p.port, p.device_id)  # type: ignore[union-attr]
-        regs = [(f"inputs[{i}].modbus", x.modbus) for i, x in enumerate(cfg.inputs)]
-        regs += [
-            (f"outputs[{i}].setpoint_modbus", o.setpoint_modbus) for i, o in enumerate(cfg.outputs)
-        ]
-        regs += [("mode.modbus", cfg.mode.modbus)]
-        regs += [("heartbeat.modbus", cfg.heartbeat.modbus if cfg.heartbeat else None)]
-        for where, reg in regs:
-            if reg is not None:
-                for a in range(reg.address, reg.address + reg.width):
-                    out.append((where, (*plc, reg.table, a)))
-        return out
-    plc = ("opcua", cfg.plant.endpoint)  # type: ignore[union-attr]
-    nodes = [(f"inputs[{i}].node", x.node) for i, x in enumerate(cfg.inputs)]
-    nodes += [(f"outputs[{i}].setpoint_node", o.setpoint_node) for i, o in enumerate(cfg.outputs)]
-    nodes += [
-        ("mode.node", cfg.mode.node),
-        ("heartbeat.node", cfg.heartbeat.node if cfg.heartbeat else None),
-    ]
-    return [(where, (*plc, node)) for where, node in nodes if node is not None]
-
-
-def conflicts(loops: Sequence[tuple[LoopConfig, Path]]) -> list[str]:
-    """Problems between the loop files of one service (``run A.toml B.toml``).
-
-    Two loops must not write the same PLC register or node, keep their state in the same
-    file, or listen on the same Zenoh endpoint with different session settings.
-
-    Parameters
-    ----------
-    loops : sequence of (LoopConfig, Path)
-
-    Returns
-    -------
-    list of str
-        ``"path: key.path: why"`` lines.
-    """
-    out: list[str] = []
-    writers: dict[tuple, tuple[str, str, Path]] = {}
-    states: dict[str, tuple[str, Path]] = {}
-    listeners: dict[str, tuple[tuple, str, Path]] = {}
-    for cfg, path in loops:
-        reported: set[str] = set()
-        for where, loc in _written(cfg):
-            other = writers.get(loc)
-            if other is not None and other[0] != cfg.name and where not in reported:
-                reported.add(where)
-                out.append(
-                    f"{path}: {where}: loop {other[0]!r} ({other[2]}) writes it too "
-                    f"({other[1]}): two loops would fight over one output"
-                )
-            writers.setdefault(loc, (cfg.name, where, path))
-        state = cfg.persistence.path
-        name = PurePath(state).name if state is not None else f"{cfg.name}.json"
-        if name in states and states[name][0] != cfg.name:
-            out.append(
-                f"{path}: persistence.path: loop {states[name][0]!r} ({states[name][1]}) keeps "
-                f"its state in {name!r} too: each would load the other's and start cold"
-            )
-        states.setdefault(name, (cfg.name, path))
-        t = cfg.telemetry
-        if t.enabled:
-            key = (
-                cfg.site,
-                t.mode,
-                tuple(t.connect),
-                tuple(t.listen),
-                t.multicast_scouting,
-                t.config_file,
-            )
-            for ep in t.listen:
-                seen = listeners.get(ep)
-                if seen is not None and seen[0] != key:
-                    out.append(
-                        f"{path}: telemetry.listen: {ep} is also the endpoint of loop "
-                        f"{seen[1]!r} ({seen[2]}) with other session settings: the second "
-                        "session cannot listen there"
-                    )
-                listeners.setdefault(ep, (key, cfg.name, path))
-    return out

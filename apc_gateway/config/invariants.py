@@ -160,6 +160,14 @@ def _register_problems(cfg: LoopConfig) -> list[str]:
         if why is not None:
             shown = ", ".join(f"{k} = {v}" for k, v in cfg.mode.codes.items())
             out.append(f"mode.codes: {shown} do not fit the {reg.type} mode.modbus ({why})")
+    ack = getattr(cfg, "ack", None)
+    if ack is not None and ack.modbus is not None:
+        why = register_misfit(ack.modbus, np.array([0.0]), exact=True)
+        if why is not None:
+            out.append(
+                f"ack.modbus: the gateway clears the acknowledgement by writing 0 ({why}): "
+                "that write would fail, commands included"
+            )
     for i, o in enumerate(cfg.outputs):
         if o.modbus is not None and o.modbus.type == "bool":
             out.append(

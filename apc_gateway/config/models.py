@@ -322,7 +322,7 @@ class AckConfig(_Model):
     """
 
     modbus: Register | None = None
-    node: str | None = None
+    node: NodeId | None = None
 
 
 class DriverConfig(_Model):
