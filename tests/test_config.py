@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 import pytest
@@ -95,6 +96,19 @@ def test_unreadable_files_are_clear_errors(tmp_path, capsys):
     err = capsys.readouterr().err.splitlines()
     assert err[0].startswith(f"{bad}: not valid TOML: ")
     assert err[1] == f"{tmp_path / 'missing.toml'}: no such file"
+
+
+def test_odd_paths_are_clear_errors_and_never_block(tmp_path, capsys):
+    fifo = tmp_path / "loop.toml"
+    os.mkfifo(fifo)
+    big = tmp_path / "big.toml"
+    big.write_text("# " + "x" * (4 << 20))
+    assert main(["check", str(fifo), str(tmp_path), str(big)]) == 2
+    assert capsys.readouterr().err.splitlines() == [
+        f"{fifo}: not a regular file",
+        f"{tmp_path}: is a directory, not a loop file",
+        f"{big}: larger than 4 MiB: not a loop file",
+    ]
 
 
 def test_errors_are_collected_not_stopped_at_the_first(tmp_path):

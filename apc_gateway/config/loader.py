@@ -272,6 +272,8 @@ def _too_deep(data: Any) -> str | None:
 
 def _read(p: Path) -> dict:
     try:
+        if p.exists() and not (p.is_file() or p.is_dir()):  # a FIFO would block the read
+            raise ConfigError([f"{p}: not a regular file"])
         with p.open("rb") as fh:
             raw = fh.read(MAX_FILE_BYTES + 1)
     except FileNotFoundError:

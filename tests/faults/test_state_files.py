@@ -172,6 +172,10 @@ PAYLOADS: dict[str, tuple[Callable[[dict], None], str]] = {
         _set(("controller", "x"), _array([1.0, 2.0])),
         "state.x: has shape (2,), need (12,)",
     ),
+    "x-huge": (
+        _set(("controller", "x"), _array([1.0] * 1_000_000)),
+        "state.x: has shape (1000000,), need (12,)",
+    ),
     "x-1e300": (_set(("controller", "x"), _array([1e300] * 12)), "holds values beyond"),
     "structure-other": (
         _set(("controller", "structure", "horizon"), 5),
