@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 import pytest
@@ -41,7 +42,7 @@ def _broken(tmp_path: Path, old: str, new: str, name: str = "tank.toml") -> Path
             'offset = "integral"',
             "controller.offset: must be one of 'none', 'bias' or 'delta', got \"integral\"",
         ),
-        ("period_s = 1.0", "period_s = -1.0", "period_s: must be > 0, got -1.0"),
+        ("period_s = 1.0", "period_s = -1.0", "period_s: must be >= 0.001, got -1.0"),
         ("port = 5020", 'port = "x"', 'plant.port: must be a whole number, got "x"'),
         ("port = 5020", "port = 70000", "plant.port: must be <= 65535, got 70000"),
         ('name = "quadtank"', 'name = "tank 1"', "name: must start with a letter"),
@@ -70,7 +71,8 @@ def _broken(tmp_path: Path, old: str, new: str, name: str = "tank.toml") -> Path
         (
             "A = [[[1.80292, 0.0321], [0.01289, 1.79744]], ",
             "A = [[[1.80292, 0.0321, 1.0], [0.01289, 1.79744, 1.0]], ",
-            "controller.prior.A: must have shape (2, 2, 2)",
+            "controller.prior.A[0][0]: has 3 entries, need 2, one per output "
+            "(n x outputs x outputs = 2 x 2 x 2)",
         ),
     ],
 )
@@ -94,6 +96,19 @@ def test_unreadable_files_are_clear_errors(tmp_path, capsys):
     err = capsys.readouterr().err.splitlines()
     assert err[0].startswith(f"{bad}: not valid TOML: ")
     assert err[1] == f"{tmp_path / 'missing.toml'}: no such file"
+
+
+def test_odd_paths_are_clear_errors_and_never_block(tmp_path, capsys):
+    fifo = tmp_path / "loop.toml"
+    os.mkfifo(fifo)
+    big = tmp_path / "big.toml"
+    big.write_text("# " + "x" * (4 << 20))
+    assert main(["check", str(fifo), str(tmp_path), str(big)]) == 2
+    assert capsys.readouterr().err.splitlines() == [
+        f"{fifo}: not a regular file",
+        f"{tmp_path}: is a directory, not a loop file",
+        f"{big}: larger than 4 MiB: not a loop file",
+    ]
 
 
 def test_errors_are_collected_not_stopped_at_the_first(tmp_path):
