@@ -1059,15 +1059,7 @@ def test_a_dangerous_file_is_refused_or_warned_about(
 def test_shipped_loop_files_warn_only_where_they_are_risky(capsys):
     for path in sorted(CONFIGS.glob("*.toml")):
         lines = warnings_for(load_loop_config(path), path=path)
-        expected = (
-            [
-                f"{path}: warning: plant.timeout_s: 0.1 s is longer than the period (0.066 s): "
-                "one late reply overruns the cycle and the next cycles are skipped"
-            ]
-            if path.name == "drone-opcua-secure.toml"
-            else []
-        )
-        assert lines == expected, path.name
+        assert lines == [], path.name
 
 
 def test_run_judges_timing_at_its_speed():
