@@ -2,8 +2,9 @@
 
 The composition starts the quadruple-tank emulator (Table 3 parameters, sensor noise
 2 mV) as a real Modbus TCP server on loopback, runs the gateway on the shipped loop file
-``configs/quadtank-modbus.toml`` (real Modbus client, real Zenoh telemetry on loopback)
-and plays an operator's scenario through the PLC registers, as an HMI would:
+``configs/quadtank-modbus.toml`` (its copy in the package, so a wheel install runs it too;
+real Modbus client, real Zenoh telemetry on loopback) and plays an operator's scenario
+through the PLC registers, as an HMI would:
 
 ====  ========================================================================
 t/s   action (plant time)
@@ -38,6 +39,7 @@ import numpy as np
 
 from apc_gateway.app import LoopSpec, install_stop_handlers, run_service
 from apc_gateway.config import ConfigError, load_loop_config
+from apc_gateway.configs_data import QUADTANK_MODBUS, packaged_loop_file
 from apc_gateway.control import iae, ise, itae, overshoot
 from apc_gateway.runtime import LoopStatus
 from plant_emulators.servers.emulator import PlantEmulator
@@ -59,8 +61,12 @@ END_S = 580.0
 
 
 def shipped_config() -> Path:
-    """The loop file the demo runs (``configs/quadtank-modbus.toml`` of the source tree)."""
-    return Path(__file__).resolve().parents[1] / "configs" / "quadtank-modbus.toml"
+    """The loop file the demo runs: the packaged copy of ``configs/quadtank-modbus.toml``.
+
+    It is package data (:mod:`apc_gateway.configs_data`), so the demo runs from a wheel
+    install as well as from a checkout.
+    """
+    return packaged_loop_file(QUADTANK_MODBUS)
 
 
 @dataclass

@@ -29,17 +29,17 @@ import sys
 import threading
 import time
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 
 from apc_gateway.app import LoopSpec, run_service
 from apc_gateway.config import load_loop_config
+from apc_gateway.configs_data import QUADTANK_MODBUS, packaged_loop_file
 from apc_gateway.runtime import ControlLoop, LoopStatus
 
 __all__ = ["GatewayRun", "raw_modbus_rtt_ms", "run_gateway_bench"]
 
-_CONFIG = Path(__file__).resolve().parents[2] / "configs" / "quadtank-modbus.toml"
+_CONFIG = packaged_loop_file(QUADTANK_MODBUS)  # configs/quadtank-modbus.toml, packaged
 
 
 @dataclass(frozen=True)
