@@ -1,20 +1,28 @@
 # The quadruple-tank emulator (a Modbus TCP "PLC") and the gateway controlling it.
 #
-#   docker compose -f deploy/container/compose.yaml up --build -d
-#   podman compose -f deploy/container/compose.yaml up --build -d     (or podman-compose)
+#   deploy/container/build.sh                                   # the image, HEALTHCHECK kept
+#   podman-compose -p apc-gateway-demo -f deploy/container/compose.yaml up -d
+#   docker compose -f deploy/container/compose.yaml up -d       (Docker's compose plugin)
+#
+# Build the image with build.sh first and start without --build: podman-compose builds in
+# podman's default OCI format, which drops the image's HEALTHCHECK (the gateway's health
+# check is therefore declared here as well, where every compose keeps it).
 #
 # The gateway reads deploy/container/quadtank.toml (plant host = the service name `plant`).
 # From the host: telemetry with `apc-gateway tail --connect tcp/127.0.0.1:7447`; faults
 # through the emulator's control socket, e.g.
 #   printf '{"fault": "silence:30"}\n' | nc -q1 127.0.0.1 5021
-# (the gateway container turns unhealthy 15-30 s later). See docs/deploy.md.
+# (the gateway turns unhealthy 15-30 s later). Host ports: APC_CONTROL_PORT (default
+# 5021) and APC_ZENOH_PORT (default 7447), both on the host's loopback. See docs/deploy.md.
 name: apc-gateway-demo
 
 x-image: &image
-  image: localhost/apc-gateway:0.1.0
+  image: ${APC_IMAGE:-localhost/apc-gateway:0.1.0}
   build:
     context: ../..
     dockerfile: deploy/container/Containerfile
+    args:
+      PYTHON_IMAGE: ${PYTHON_IMAGE:-python:3.11-slim-bookworm}
 
 services:
   plant:
@@ -29,18 +37,15 @@ services:
       - --noise
       - "0.002"
     # The image's health check is the gateway's; the emulator is healthy when it listens.
+    # (String form = CMD-SHELL: podman-compose 1.0 mangles the CMD list form.)
     healthcheck:
-      test:
-        - CMD
-        - python
-        - -c
-        - import socket; socket.create_connection(("127.0.0.1", 5020), timeout=2).close()
+      test: python -c 'import socket; socket.create_connection(("127.0.0.1", 5020), timeout=2).close()'
       interval: 5s
       timeout: 3s
       retries: 5
       start_period: 10s
     ports:
-      - "127.0.0.1:5021:5021"  # control socket (no authentication: host loopback only)
+      - "127.0.0.1:${APC_CONTROL_PORT:-5021}:5021"  # control socket (no authentication)
     read_only: true
     cap_drop: [ALL]
     security_opt: ["no-new-privileges:true"]
@@ -53,11 +58,20 @@ services:
     volumes:
       - ./quadtank.toml:/etc/apc-gateway/loop.toml:ro
       - gateway-state:/var/lib/apc-gateway
+    # podman-compose 1.0 starts in this order but does not wait for `plant` to be healthy;
+    # the gateway retries the connection (reconnect backoff) until the plant answers.
     depends_on:
       plant:
         condition: service_healthy
+    # The image's HEALTHCHECK, declared again for compose (kept whatever the image format).
+    healthcheck:
+      test: apc-gateway health --file /tmp/apc-gateway.health --max-age 10
+      interval: 5s
+      timeout: 3s
+      retries: 3
+      start_period: 60s
     ports:
-      - "127.0.0.1:7447:7447"  # Zenoh telemetry
+      - "127.0.0.1:${APC_ZENOH_PORT:-7447}:7447"  # Zenoh telemetry
     read_only: true
     tmpfs:
       - /tmp

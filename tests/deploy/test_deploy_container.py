@@ -1,6 +1,7 @@
 """Container files: hadolint clean, and the Containerfile, compose file and loop file agree.
 
-No container engine runs on the test machines: nothing here builds or runs an image.
+Nothing here builds or runs an image (the default suite needs no container engine): the
+real build and run are ``tests/deploy/test_container.py``, marker ``container``.
 """
 
 from __future__ import annotations
@@ -136,3 +137,20 @@ def test_cli_check_accepts_the_container_loop_file():
         timeout=60,
     )
     assert proc.returncode == 0, proc.stderr
+
+
+def test_compose_declares_the_images_healthcheck_for_the_gateway():
+    """podman-compose builds in OCI format (no HEALTHCHECK): compose must carry it too."""
+    ins = _instructions()
+    image_check = _exec_form(next(a for k, a in ins if k == "HEALTHCHECK"))
+    gateway = COMPOSE.read_text().split("\n  gateway:\n", 1)[1]
+    test = re.search(r"^    healthcheck:\n      test: (.+)$", gateway, re.MULTILINE)
+    assert test, "the gateway service has no healthcheck"
+    assert test.group(1) == " ".join(image_check)
+    interval = re.search(r"^HEALTHCHECK --interval=(\S+) ", CONTAINERFILE.read_text(), re.M)
+    assert interval and f"      interval: {interval.group(1)}\n" in gateway
+
+
+def test_containerfile_has_no_syntax_line_that_needs_a_registry():
+    first = CONTAINERFILE.read_text().splitlines()[0]
+    assert not first.lower().startswith("# syntax="), "BuildKit would pull the frontend image"
