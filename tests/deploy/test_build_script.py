@@ -110,7 +110,7 @@ def test_without_a_registry_podman_builds_on_the_debootstrap_base_in_docker_form
     assert build[build.index("--format") + 1] == "docker"  # the HEALTHCHECK survives
     assert build[build.index("--isolation") + 1] == "chroot"
     ignorefile = build[build.index("--ignorefile") + 1]
-    assert ignorefile == ("deploy/container/Containerfile.dockerignore")
+    assert ignorefile == "deploy/container/Containerfile.dockerignore"
     assert build[build.index("-f") + 1] == "deploy/container/Containerfile"
     assert build[build.index("-t") + 1] == "localhost/apc-gateway:t"
     assert build[-1] == "."
