@@ -291,7 +291,7 @@ class ControlLoop:
             except FieldbusError as exc:
                 st.last_error = f"write failed: {exc}"
                 self.faults.raise_("write", f"write failed: {exc}")
-                self._on_comm_loss()
+                self._on_comm_loss(counted=False)
             except ValueError as exc:  # InvalidCommandError: nothing was sent
                 st.last_error = f"write refused: {exc}"
                 self.faults.raise_("write", f"write refused before sending: {exc}")
@@ -303,8 +303,12 @@ class ControlLoop:
         self.persistence.maybe_save(st.cycles)
 
     # ---------------------------------------------------------------- pieces
-    def _on_comm_loss(self) -> None:
-        changed, reason = self.modes.observe(inputs_good=False, comm_ok=False)
+    def _on_comm_loss(self, *, counted: bool = True) -> None:
+        """A read (``counted``: the cycle is not accounted yet) or a write failed."""
+        if counted:
+            changed, reason = self.modes.observe(inputs_good=False, comm_ok=False)
+        else:
+            changed, reason = self.modes.write_failed()
         if changed:
             self._set_mode(self.modes.mode, reason)
         self.mode_register.link_lost()

@@ -52,6 +52,8 @@ class ModeMachine:
         self.bad_cycles_to_hold = bad_cycles_to_hold
         self.bad_cycles = 0
         self.comm_failures = 0
+        self._before = (0, 0)
+        self._counted = False
         self.reason = "start"
 
     def request(self, mode: Mode, *, inputs_good: bool) -> tuple[bool, str]:
@@ -71,12 +73,28 @@ class ModeMachine:
 
     def observe(self, *, inputs_good: bool, comm_ok: bool) -> tuple[bool, str]:
         """Account for one cycle; return ``(changed, reason)`` when it forces HOLD."""
-        if inputs_good and comm_ok:
+        self._before = (self.bad_cycles, self.comm_failures)
+        self._counted = not (inputs_good and comm_ok)
+        if not self._counted:
             self.bad_cycles = self.comm_failures = 0
             return False, ""
         self.bad_cycles += 1
         if not comm_ok:
             self.comm_failures += 1
+        return self._check()
+
+    def write_failed(self) -> tuple[bool, str]:
+        """The cycle :meth:`observe` accounted for then failed to write: it is a bad cycle.
+
+        A cycle counts once: if its read already made it bad, nothing more is counted.
+        """
+        if self._counted:
+            return False, ""
+        self._counted = True
+        self.bad_cycles, self.comm_failures = self._before[0] + 1, self._before[1] + 1
+        return self._check()
+
+    def _check(self) -> tuple[bool, str]:
         if self.mode in (Mode.AUTO, Mode.MANUAL) and self.bad_cycles >= self.bad_cycles_to_hold:
             self.mode = Mode.HOLD
             if self.comm_failures == self.bad_cycles:

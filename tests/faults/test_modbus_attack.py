@@ -19,23 +19,8 @@ pytestmark = pytest.mark.timeout(120)
 TIMEOUT_S = 0.25  # plant.timeout_s of configs/quadtank-modbus.toml
 SCENARIOS = modbus_scenarios(TIMEOUT_S)
 
-#: Runtime side, not fixed yet (strict: an XPASS fails, so the mark goes when it is fixed).
-#: ControlLoop.cycle counts a failed write with a second ModeMachine.observe after the
-#: cycle's good read already reset the count, so write failures never add up to HOLD
-#: (and a bad read plus a refused write count twice: HOLD after 2 cycles over OPC UA).
-RUNTIME_PENDING = {
-    "exception 4 on writes": "write failures never reach HOLD (count reset by the good read)",
-    "writes never answered": "write failures never reach HOLD (count reset by the good read)",
-}
 
-
-def _param(s: Scenario) -> object:
-    why = RUNTIME_PENDING.get(s.name)
-    marks = [pytest.mark.xfail(strict=True, reason=why)] if why else []
-    return pytest.param(s, id=s.name, marks=marks)
-
-
-@pytest.mark.parametrize("scenario", [_param(s) for s in SCENARIOS])
+@pytest.mark.parametrize("scenario", SCENARIOS, ids=[s.name for s in SCENARIOS])
 async def test_fault_class(scenario: Scenario) -> None:
     check(await run_modbus(scenario))
 

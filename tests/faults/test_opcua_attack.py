@@ -52,24 +52,7 @@ async def test_replies_racing_the_timeout_245_to_255_ms(plant) -> None:
     assert stray >= 1
 
 
-#: Runtime side, not fixed yet (strict xfail: see test_modbus_attack.RUNTIME_PENDING).
-RUNTIME_PENDING = {
-    "exception (BadDeviceFailure)": "a bad read and the refused write of one cycle count "
-    "twice: HOLD after 2 cycles, not 3",
-}
-PARAMS = [
-    pytest.param(
-        s,
-        id=s.name,
-        marks=[pytest.mark.xfail(strict=True, reason=RUNTIME_PENDING[s.name])]
-        if s.name in RUNTIME_PENDING
-        else [],
-    )
-    for s in OTHERS
-]
-
-
-@pytest.mark.parametrize("scenario", PARAMS)
+@pytest.mark.parametrize("scenario", OTHERS, ids=[s.name for s in OTHERS])
 async def test_fault_class(plant, scenario: Scenario) -> None:
     emu, runner, clock = plant
     check(await run_opcua(scenario, emu, runner, clock))

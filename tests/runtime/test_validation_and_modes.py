@@ -147,3 +147,18 @@ def test_communication_failures_count_toward_hold_like_bad_data():
     mixed = ModeMachine(Mode.MANUAL, bad_cycles_to_hold=2)
     assert mixed.observe(inputs_good=False, comm_ok=True) == (False, "")
     assert mixed.observe(inputs_good=False, comm_ok=False) == (True, "2 consecutive bad cycles")
+
+
+def test_a_failed_write_makes_the_cycle_bad_once():
+    m = ModeMachine(Mode.AUTO, bad_cycles_to_hold=3)
+    for _ in range(2):
+        assert m.observe(inputs_good=True, comm_ok=True) == (False, "")
+        assert m.write_failed() == (False, "")
+    assert m.observe(inputs_good=True, comm_ok=True) == (False, "")
+    assert m.write_failed() == (True, "communication lost for 3 cycles")
+    # a bad read and a failed write in the same cycle count once
+    n = ModeMachine(Mode.AUTO, bad_cycles_to_hold=3)
+    for _ in range(2):
+        n.observe(inputs_good=False, comm_ok=True)
+        assert n.write_failed() == (False, "")
+    assert n.bad_cycles == 2 and n.mode is Mode.AUTO
