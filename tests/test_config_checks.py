@@ -979,8 +979,8 @@ CASES = [
         TANK,
         [
             (
-                "frozen_input_travel = 0.05    # 5 % of its span (a steady plant is never frozen)",
-                "frozen_after_s = 10.0",
+                "frozen_motion = 0.01          # it should have moved 1 % of the range (0.1 V)",
+                "frozen_motion = 0.01\nfrozen_after_s = 10.0",
             )
         ],
         WARNING,
@@ -994,22 +994,15 @@ CASES = [
     ),
     pytest.param(
         TANK,
-        [("frozen_input_travel = 0.05 ", "frozen_input_travel = 1e-6 ")],
+        [("frozen_motion = 0.01 ", "frozen_motion = 1e-6 ")],
         WARNING,
         [
             (
-                "outputs[0].frozen_input_travel: 1e-06 of a span: an input move this small may "
-                "not change a quantised reading at all"
+                "outputs[0].frozen_motion: 1e-06 of the range: a predicted move this small may "
+                "not change a quantised reading at all; the loop would call it frozen"
             )
         ],
-        id="frozen_travel_tiny",
-    ),
-    pytest.param(
-        TANK,
-        [("frozen_input_travel = 0.05 ", "frozen_inputs = []\nfrozen_input_travel = 0.05 ")],
-        WARNING,
-        ["outputs[0].frozen_inputs: empty: the input-travel check never judges"],
-        id="frozen_inputs_empty",
+        id="frozen_motion_tiny",
     ),
     pytest.param(
         TANK,

@@ -185,13 +185,17 @@ def _sensor_checks(cfg: LoopConfig, i: int) -> list[str]:
             f"outputs[{i}].frozen_after_s: {o.frozen_after_s:g} s: a steady, filtered or "
             "quantised sensor reads constant for longer; the loop would call it frozen"
         )
-    if o.frozen_input_travel is not None and o.frozen_input_travel < 0.01:
+    if o.frozen_motion is not None and o.frozen_motion < 0.001:
         out.append(
-            f"outputs[{i}].frozen_input_travel: {o.frozen_input_travel:g} of a span: an input "
-            "move this small may not change a quantised reading at all"
+            f"outputs[{i}].frozen_motion: {o.frozen_motion:g} of the range: a predicted move "
+            "this small may not change a quantised reading at all; the loop would call it "
+            "frozen"
         )
-    if o.frozen_inputs == []:
-        out.append(f"outputs[{i}].frozen_inputs: empty: the input-travel check never judges")
+    if o.frozen_motion is None and o.frozen_after_s is None:
+        out.append(
+            f"outputs[{i}].frozen_motion: off and no frozen_after_s: a transmitter stuck at "
+            "an in-range value is never caught"
+        )
     if not o.model_check:
         out.append(
             f"outputs[{i}].model_check: off: a sensor that fails to a plausible value is "

@@ -103,10 +103,13 @@ class OutputSignal(_Model):
     """A controlled variable: a measurement with its setpoint.
 
     Frozen-sensor check: the value is BAD when it stays bit-for-bit identical for
-    ``frozen_cycles`` readings while an input of ``frozen_inputs`` (default: all) moved
-    by at least ``frozen_input_travel`` of its span (``None`` disables this check), or
-    for ``frozen_after_s`` plant seconds whatever the inputs did (off by default: a
-    steady, well-filtered or quantised sensor reads constant for long periods).
+    ``frozen_cycles`` readings although the prior model, fed with the inputs the plant
+    received meanwhile, predicts it should have moved by ``frozen_motion`` of ``range``
+    (``None`` disables this check; a steady plant whose inputs do not move is never
+    judged), or when it is constant for ``frozen_after_s`` plant seconds whatever the
+    inputs did (off by default: a steady, quantised or well-filtered sensor reads
+    constant). A transmitter that updates slower than the loop needs ``frozen_cycles``
+    above its update period.
 
     Model check (``model_check``): a reading whose one-step prediction error exceeds
     ``model_check_sigmas`` times the loop's recent error band plus ``model_check_floor``
@@ -119,9 +122,8 @@ class OutputSignal(_Model):
     node: NodeId | None = None
     range: tuple[FiniteFloat, FiniteFloat]
     max_rate: PositiveFloat | None = None
-    frozen_cycles: Annotated[int, Field(ge=2, le=100_000)] = 20
-    frozen_input_travel: Annotated[float, Field(gt=0, le=1, allow_inf_nan=False)] | None = 0.05
-    frozen_inputs: list[Annotated[str, Field(pattern=_NAME)]] | None = None
+    frozen_cycles: Annotated[int, Field(ge=2, le=100_000)] = 3
+    frozen_motion: Annotated[float, Field(gt=0, le=1, allow_inf_nan=False)] | None = 0.01
     frozen_after_s: PositiveFloat | None = None
     model_check: bool = True
     model_check_sigmas: Annotated[float, Field(ge=3, le=1000, allow_inf_nan=False)] = 8.0
@@ -462,14 +464,6 @@ class LoopConfig(_Model):
         check_prior_shape(c.prior.B, (c.m, r, s), "controller.prior.B", "m", "input")
         if isinstance(c.driver, list) and len(c.driver) != r:
             raise ValueError(f"controller.driver: give one driver or {r} (one per output)")
-        inputs = {i.name for i in self.inputs}
-        for k, o in enumerate(self.outputs):
-            unknown = sorted(set(o.frozen_inputs or ()) - inputs)
-            if unknown:
-                raise ValueError(
-                    f"outputs[{k}].frozen_inputs: {', '.join(unknown)} is not an input "
-                    f"(inputs: {', '.join(sorted(inputs))})"
-                )
         thr = c.adaptation.reset_threshold
         if isinstance(thr, list) and len(thr) != r:
             raise ValueError(

@@ -359,7 +359,7 @@ class ControlLoop:
         checked = self.measurements.check(
             reading,
             reading.finished * self.speed,  # rate limits are per plant second
-            self._applied_fraction(reading),
+            self._applied(reading),
             ctrl.predict_output() if ctrl is not None else None,
             self._coasted + 1,
         )
@@ -379,14 +379,6 @@ class ControlLoop:
         if bad.any():
             st.last_error = "bad measurement"
         return y, bad
-
-    def _applied_fraction(self, reading: Reading) -> np.ndarray | None:
-        u = self._applied(reading)
-        if u is None:
-            return None
-        lo = np.array([r[0] for r in self._u_ranges])
-        hi = np.array([r[1] for r in self._u_ranges])
-        return (u - lo) / (hi - lo)
 
     def _handle_mode_register(self, reading: Reading, good: bool) -> None:
         if self.plan.mode is None:

@@ -8,6 +8,8 @@ a-priori prediction, and keeps the latches and the error band between cycles.
 
 from __future__ import annotations
 
+from collections import deque
+
 import numpy as np
 
 from apc_gateway.config.models import LoopConfig
@@ -16,50 +18,35 @@ from apc_gateway.fieldbus.base import Quality, Reading, SignalValue
 from .model_check import PredictionBand
 from .validation import MeasurementCheck, SignalValidator
 
-__all__ = ["Measurements", "influential_inputs"]
+__all__ = ["Measurements", "prior_step_responses"]
+
+_MOTION_SAMPLES = 200
+"""Samples of input history the frozen check's motion rule looks back over."""
 
 
-def influential_inputs(
-    config: LoopConfig, *, samples: int = 20, share: float = 0.1
-) -> list[tuple[int, ...]]:
-    """The inputs that move each output, by the prior model's step responses.
+def prior_step_responses(config: LoopConfig, samples: int) -> np.ndarray:
+    """Step responses of the loop file's prior model, shape ``(samples, r, s)``.
 
-    Input ``j`` moves output ``i`` when the prior's response of ``y_i`` to a unit step of
-    ``u_j``, after ``max(samples, 3 * horizon)`` samples, is at least ``share`` of the
-    largest response of ``y_i`` (scaled by the inputs' spans). A frozen check then
-    never blames a sensor for not following an input that does not drive it (the drone's
-    yaw does not answer the x command).
-
-    Returns
-    -------
-    list of tuple of int
-        Per output, the indexes of its influential inputs (never empty).
+    ``S[k, i, j]``: the change of output ``i``, ``k + 1`` samples after a unit step of
+    input ``j`` (output units per input unit), for the model form the loop uses (an
+    increments model when ``controller.offset = "delta"``). Non-finite values (an
+    explosive prior) become 0: they must not make a frozen check fire.
     """
     c = config.controller
     A, B = np.asarray(c.prior.A, dtype=float), np.asarray(c.prior.B, dtype=float)
     n, r, s = A.shape[0], A.shape[1], B.shape[2]
-    steps = max(samples, 3 * c.horizon)
-    spans = np.array([i.range[1] - i.range[0] for i in config.inputs], dtype=float)
-    y = np.zeros((steps + n, r, s))  # response of every output to a step of every input
-    for k in range(n, steps + n):
-        acc = sum(A[i] @ y[k - 1 - i] for i in range(n))
-        # an increments model sees the step once (du = 1 at the first sample), an
-        # absolute one sees u = 1 from then on
-        for i in range(B.shape[0]):
-            if c.offset == "delta":
-                if k - n == i:
+    y = np.zeros((samples + n, r, s))
+    with np.errstate(all="ignore"):
+        for k in range(n, samples + n):
+            acc = sum(A[i] @ y[k - 1 - i] for i in range(n))
+            # an increments model sees the step once (du = 1 at the first sample), an
+            # absolute one sees u = 1 from then on
+            for i in range(B.shape[0]):
+                if (k - n == i) if c.offset == "delta" else (k - n >= i):
                     acc = acc + B[i]
-            elif k - n >= i:
-                acc = acc + B[i]
-        y[k] = acc
-    final = np.abs(y.sum(axis=0) if c.offset == "delta" else y[-1]) * spans
-    final = np.nan_to_num(final, nan=0.0, posinf=0.0, neginf=0.0)
-    out = []
-    for i in range(r):
-        top = final[i].max()
-        picked = tuple(int(j) for j in np.flatnonzero(final[i] >= share * top)) if top > 0 else ()
-        out.append(picked or tuple(range(s)))
-    return out
+            y[k] = acc
+        out = np.cumsum(y[n:], axis=0) if c.offset == "delta" else y[n:]
+    return np.nan_to_num(out, nan=0.0, posinf=0.0, neginf=0.0)
 
 
 class Measurements:
@@ -71,9 +58,7 @@ class Measurements:
     """
 
     def __init__(self, config: LoopConfig) -> None:
-        inputs = [i.name for i in config.inputs]
         self.names = tuple(o.name for o in config.outputs)
-        watched = influential_inputs(config)
         self.validators = [
             SignalValidator(
                 o.name,
@@ -82,17 +67,19 @@ class Measurements:
                     o.range[1],
                     o.max_rate,
                     frozen_cycles=o.frozen_cycles,
-                    frozen_input_travel=o.frozen_input_travel,
-                    frozen_inputs=(
-                        watched[k]
-                        if o.frozen_inputs is None
-                        else tuple(inputs.index(n) for n in o.frozen_inputs)
+                    frozen_motion=(
+                        None
+                        if o.frozen_motion is None
+                        else o.frozen_motion * (o.range[1] - o.range[0])
                     ),
                     frozen_after_s=o.frozen_after_s,
                 ),
             )
-            for k, o in enumerate(config.outputs)
+            for o in config.outputs
         ]
+        self._steps = prior_step_responses(config, _MOTION_SAMPLES)
+        self._du: deque[np.ndarray] = deque(maxlen=_MOTION_SAMPLES)
+        self._u_prev: np.ndarray | None = None
         self.band = PredictionBand(
             [o.model_check_band for o in config.outputs],
             [o.model_check_sigmas for o in config.outputs],
@@ -115,7 +102,8 @@ class Measurements:
         t : float
             Read time in plant seconds.
         inputs : ndarray, shape (s,), optional
-            Applied inputs as fractions of their spans (frozen check).
+            The inputs the plant has now (read back), in their units (frozen check);
+            None when unknown.
         prediction : ndarray, shape (r,), optional
             The controller's a-priori prediction of this reading (None: no model check,
             e.g. before the first cycle or after the histories were lost).
@@ -123,9 +111,10 @@ class Measurements:
             Samples since each output's last measured value entered the histories (1 in
             normal operation).
         """
+        motion = self._motion(inputs)
         out = [
-            v.validate(reading.get(name), t, inputs)
-            for name, v in zip(self.names, self.validators, strict=True)
+            v.validate(reading.get(name), t, None if motion is None else motion[:, i])
+            for i, (name, v) in enumerate(zip(self.names, self.validators, strict=True))
         ]
         if prediction is None:  # no model (start, lost link): the rate envelope alone
             return out
@@ -144,6 +133,18 @@ class Measurements:
         fresh = np.array([not c.detail.startswith("released") for c in out])
         self.band.update(error, plausible & ~suspect & fresh & (np.asarray(horizon) <= 1))
         return out
+
+    def _motion(self, inputs: np.ndarray | None) -> np.ndarray | None:
+        """Predicted output motion over the last 1..N samples, shape ``(N, r)`` (abs)."""
+        if inputs is None or not np.isfinite(inputs).all():
+            self._u_prev = None
+            return None
+        du = np.zeros_like(inputs) if self._u_prev is None else inputs - self._u_prev
+        self._u_prev = np.array(inputs, dtype=float)
+        self._du.appendleft(du)
+        recent = np.array(self._du)  # (m, s), newest first
+        # the m-th entry: sum over the last m increments of S[j] @ du[j]
+        return np.abs(np.cumsum(np.einsum("jrs,js->jr", self._steps[: len(recent)], recent), 0))
 
     def acknowledge(self, output: str | None = None) -> list[str]:
         """Release the latch of one output (or all); return the outputs that were latched."""

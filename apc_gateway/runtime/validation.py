@@ -3,17 +3,17 @@
 A value is BAD when it arrived with bad protocol quality, is not finite or is subnormal,
 lies outside its engineering range, has moved further from the last *good* value than
 its rate limit allows in the time since (the envelope ``|y - y_good| <= max_rate * dt``),
-or is frozen (bit-for-bit identical although the loop moved its inputs, or for longer
-than a configured time). A rate violation *latches*: the signal stays BAD until it is
-back inside the envelope of its last good value (and, when the loop can judge it, agrees
-with the model: :mod:`apc_gateway.runtime.model_check`) or an operator acknowledges it.
+or is frozen (bit-for-bit identical although the model, fed with the inputs the plant
+received, says it should have moved; or constant for longer than a configured time). A
+rate violation *latches*: the signal stays BAD until it is back inside the envelope of
+its last good value (and, when the loop can judge it, agrees with the model:
+:mod:`apc_gateway.runtime.model_check`) or an operator acknowledges it.
 Bad data is never written through and never fed to the adaptation.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -37,13 +37,11 @@ class MeasurementCheck:
     max_rate : float or None
         Largest plausible ``|dy/dt|`` in units per second (plant time).
     frozen_cycles : int or None
-        Identical consecutive readings after which the input-travel rule judges the value
-        frozen (None disables the frozen checks that count readings).
-    frozen_input_travel : float or None
-        The value is frozen when, over those readings, one of ``frozen_inputs`` moved by at
-        least this fraction of its span (None: this rule is off).
-    frozen_inputs : tuple of int or None
-        Indexes of the inputs the travel rule watches; None: all.
+        Identical consecutive readings after which the motion rule may judge the value
+        frozen (None disables it).
+    frozen_motion : float or None
+        The value is frozen when, over those readings, the model predicts it should have
+        moved by at least this much (output units; None: this rule is off).
     frozen_after_s : float or None
         A value constant for this many seconds is frozen whatever the inputs did (None:
         off, the default: a steady, quantised or well-filtered sensor reads constant).
@@ -53,8 +51,7 @@ class MeasurementCheck:
     high: float = math.inf
     max_rate: float | None = None
     frozen_cycles: int | None = None
-    frozen_input_travel: float | None = None
-    frozen_inputs: tuple[int, ...] | None = None
+    frozen_motion: float | None = None
     frozen_after_s: float | None = None
 
 
@@ -81,8 +78,7 @@ class SignalValidator:
         self._run_value: float | None = None  # the value of the current identical run
         self._run_count = 0
         self._run_since = 0.0
-        self._run_u0: np.ndarray | None = None
-        self._run_travel = 0.0
+        self._run_motion = 0.0
         self.frozen = False
         """Whether the last reading was judged frozen (its recent history is the stuck value)."""
 
@@ -110,7 +106,7 @@ class SignalValidator:
         return True
 
     def validate(
-        self, sample: SignalValue, t: float, inputs: Sequence[float] | None = None
+        self, sample: SignalValue, t: float, motion: np.ndarray | None = None
     ) -> SignalValue:
         """Return the sample with its quality decided and the reason in ``detail``.
 
@@ -120,9 +116,10 @@ class SignalValidator:
             As read from the fieldbus (with protocol quality).
         t : float
             Read time in seconds (plant time: the rate limit is per plant second).
-        inputs : sequence of float, optional
-            The inputs the plant has now, each as a fraction of its span, shape ``(s,)``
-            (for the frozen check's input-travel rule); None when unknown.
+        motion : ndarray, shape (N,), optional
+            ``motion[m - 1]``: how far the model predicts this output has moved over the
+            last ``m`` samples from the input changes the plant received in them (output
+            units; the frozen check's motion rule). None when unknown.
         """
         if sample.quality is Quality.BAD:
             return sample
@@ -132,7 +129,7 @@ class SignalValidator:
         if v != 0.0 and abs(v) < FLOAT32_MIN_NORMAL:
             return SignalValue(v, Quality.BAD, f"{self.name}: subnormal value {v!r}")
         c = self.check
-        frozen = self._frozen(v, t, inputs)
+        frozen = self._frozen(v, t, motion)
         self.frozen = frozen is not None
         if not c.low <= v <= c.high:
             return SignalValue(
@@ -180,36 +177,28 @@ class SignalValidator:
     def _reset_run(self) -> None:
         self._run_value = None
         self._run_count = 0
-        self._run_u0 = None
-        self._run_travel = 0.0
+        self._run_motion = 0.0
 
-    def _frozen(self, v: float, t: float, inputs: Sequence[float] | None) -> str | None:
+    def _frozen(self, v: float, t: float, motion: np.ndarray | None) -> str | None:
         c = self.check
-        u = None
-        if inputs is not None:
-            arr = np.asarray(inputs, dtype=float)
-            u = arr if c.frozen_inputs is None else arr[list(c.frozen_inputs)]
-            if not np.isfinite(u).all():
-                u = None
         if v != self._run_value:
             self._run_value, self._run_count, self._run_since = v, 0, t
-            self._run_u0, self._run_travel = u, 0.0
+            self._run_motion = 0.0
             return None
         self._run_count += 1
-        if u is not None:
-            if self._run_u0 is None or self._run_u0.shape != u.shape:
-                self._run_u0 = u
-            elif u.size:
-                self._run_travel = max(self._run_travel, float(np.max(np.abs(u - self._run_u0))))
+        if motion is not None and motion.size:
+            predicted = float(motion[min(self._run_count, motion.size) - 1])
+            if math.isfinite(predicted):
+                self._run_motion = max(self._run_motion, predicted)
         if (
             c.frozen_cycles is not None
-            and c.frozen_input_travel is not None
+            and c.frozen_motion is not None
             and self._run_count >= c.frozen_cycles
-            and self._run_travel >= c.frozen_input_travel
+            and self._run_motion >= c.frozen_motion
         ):
             return (
                 f"{self.name}: frozen at {v:g} for {self._run_count} cycles although the "
-                f"inputs moved {100 * self._run_travel:.3g} % of their span"
+                f"model says it should have moved {self._run_motion:.4g}"
             )
         if c.frozen_after_s is not None and t - self._run_since >= c.frozen_after_s:
             return f"{self.name}: frozen at {v:g} for {t - self._run_since:.4g} s"

@@ -224,7 +224,7 @@ async def test_a_stuck_sensor_is_frozen_once_the_loop_moves_its_inputs():
     await run(loop, plc, clock, 40)
     assert loop.status.mode is Mode.HOLD
     frozen = [e["message"] for e in sink.events if e["kind"] == "fault"]
-    assert any("frozen at" in m and "although the inputs moved" in m for m in frozen), frozen
+    assert any("frozen at" in m and "the model says it should have moved" in m for m in frozen)
 
 
 # ------------------------------------------------------ defect 4: one late reply is one
@@ -377,13 +377,26 @@ async def test_the_supervisor_restarts_a_loop_whose_task_ended_and_says_so(endin
     await asyncio.wait_for(task, 5)
 
 
-def test_the_frozen_check_watches_the_inputs_that_drive_each_output():
-    from apc_gateway.runtime.measurements import influential_inputs
+def test_the_frozen_check_asks_the_prior_model_which_inputs_move_which_output():
+    from apc_gateway.runtime.measurements import Measurements
 
-    tank = load_loop_config(TANK)
     drone = load_loop_config(ROOT / "configs" / "drone-modbus.toml")
-    assert influential_inputs(tank) == [(0, 1), (0, 1)]  # both pumps fill both tanks
-    assert influential_inputs(drone) == [(0,), (1,), (2,), (3,)]  # each axis its command
+    m = Measurements(drone)
+    held = {"x": 0.0, "y": 0.0, "z": 1.0, "yaw": 0.5}
+    frozen = []
+    for k in range(40):  # x is commanded hard; the others are held where they are
+        u = np.array([0.5 * (k > 2), 0.0, 0.0, 0.0])
+        values = {n: SignalValue(v + (0.01 * k if n == "x" else 0.0)) for n, v in held.items()}
+        out = m.check(Reading(values, k, k), float(k), u, None, np.ones(4))
+        frozen.append([c.quality.name for c in out])
+    assert all(q == ["GOOD"] * 4 for q in frozen)  # yaw does not answer u_x: not frozen
+    m = Measurements(drone)
+    for k in range(20):  # now x is stuck although u_x moves it (1 % of 40 m in ~12 samples)
+        u = np.array([0.5 * (k > 0), 0.0, 0.0, 0.0])
+        values = {n: SignalValue(v) for n, v in held.items()}
+        out = m.check(Reading(values, k, k), float(k), u, None, np.ones(4))
+    assert [c.quality.name for c in out] == ["BAD", "GOOD", "GOOD", "GOOD"]
+    assert "should have moved" in out[0].detail
 
 
 async def test_a_stuck_sensor_that_comes_back_is_good_again_within_two_periods():

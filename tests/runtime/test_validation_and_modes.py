@@ -2,6 +2,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 
 from apc_gateway.fieldbus import Quality, SignalValue
@@ -74,34 +75,30 @@ def test_acknowledge_releases_a_latch_and_takes_the_value_as_the_new_reference()
     assert v.acknowledge() is False  # nothing latched
 
 
-def test_a_steady_sensor_is_never_frozen_when_the_inputs_do_not_move():
-    v = SignalValidator("y1", MeasurementCheck(frozen_cycles=20, frozen_input_travel=0.05))
-    results = {
-        v.validate(SignalValue(5.48193), float(t), [0.25, 0.25]).quality for t in range(5000)
+def test_a_steady_sensor_is_never_frozen_when_the_model_predicts_no_motion():
+    v = SignalValidator("y1", MeasurementCheck(frozen_cycles=3, frozen_motion=0.1))
+    still = np.zeros(200)
+    assert {v.validate(SignalValue(5.48193), float(t), still).quality for t in range(5000)} == {
+        Quality.GOOD
     }
-    assert results == {Quality.GOOD}
-    # input chatter of 2 % peak to peak around a steady operating point is not travel
-    chatter = [
-        v.validate(SignalValue(5.48193), 5000.0 + t, [0.25 + 0.01 * (-1) ** t, 0.25])
-        for t in range(200)
-    ]
-    assert {c.quality for c in chatter} == {Quality.GOOD}
+    small = np.full(200, 0.05)  # the inputs moved, but by the model not enough to show
+    assert {v.validate(SignalValue(5.48193), 5000.0 + t, small).quality for t in range(50)} == {
+        Quality.GOOD
+    }
 
 
-def test_a_value_that_does_not_move_although_the_inputs_did_is_frozen():
-    v = SignalValidator("y1", MeasurementCheck(frozen_cycles=3, frozen_input_travel=0.05))
-    u = [[0.2, 0.5], [0.23, 0.5], [0.26, 0.5], [0.3, 0.5], [0.3, 0.5]]
-    results = [v.validate(SignalValue(2.0), float(t), u[t]) for t in range(5)]
+def test_a_value_that_does_not_move_although_the_model_says_it_should_is_frozen():
+    v = SignalValidator("y1", MeasurementCheck(frozen_cycles=3, frozen_motion=0.1))
+    motion = np.linspace(0.04, 8.0, 200)  # motion[m - 1]: predicted over the last m samples
+    results = [v.validate(SignalValue(2.0), float(t), motion) for t in range(5)]
     assert [r.quality for r in results] == [Quality.GOOD] * 3 + [Quality.BAD] * 2
     assert results[3].detail == (
-        "y1: frozen at 2 for 3 cycles although the inputs moved 10 % of their span"
+        "y1: frozen at 2 for 3 cycles although the model says it should have moved 0.12"
     )
-    assert v.validate(SignalValue(2.01), 6.0, [0.3, 0.5]).quality is Quality.GOOD
-    # only the inputs it watches count
-    w = SignalValidator(
-        "y1", MeasurementCheck(frozen_cycles=3, frozen_input_travel=0.05, frozen_inputs=(1,))
-    )
-    assert {w.validate(SignalValue(2.0), float(t), u[t]).quality for t in range(5)} == {
+    assert v.validate(SignalValue(2.01), 6.0, motion).quality is Quality.GOOD
+    # unknown inputs (no read-back): the motion rule cannot judge
+    w = SignalValidator("y1", MeasurementCheck(frozen_cycles=3, frozen_motion=0.1))
+    assert {w.validate(SignalValue(2.0), float(t), None).quality for t in range(50)} == {
         Quality.GOOD
     }
 
