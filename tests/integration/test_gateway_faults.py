@@ -99,8 +99,8 @@ async def test_nan_sensor_is_bad_never_written_and_pauses_adaptation():
             assert all(s["good"] is False for s in gw.trace.status[n_fault + 1 :])
             emu.clear("all")
             await until(lambda: gw.loop.status.quality.get("y1") == "GOOD", 2, "GOOD again")
-            await asyncio.sleep(0.3)
-            assert est.updates > updates  # adaptation resumed (in HOLD, tracking)
+            # adaptation resumes (in HOLD, tracking) once the histories hold measured data
+            await until(lambda: est.updates > updates, 5, "adaptation resumed")
             assert "signal:y1" not in gw.loop.faults.active
             emu.runner.write("mode_request", 2)
             await until(lambda: gw.loop.status.mode.name == "AUTO", 5, "AUTO again")
@@ -117,8 +117,12 @@ async def test_out_of_range_and_frozen_sensors_are_bad():
             assert "outside the range [0, 10]" in msg or "changes at" in msg
             emu.clear("all")
             await until(lambda: "signal:y2" not in gw.loop.faults.active, 3, "y2 recovery")
+            emu.runner.write("mode_request", 2)  # AUTO again, then a step on y1
+            await until(lambda: gw.loop.status.mode.name == "AUTO", 5, "AUTO again")
             emu.inject("freeze:y1")
-            # frozen_cycles = 30 in the shipped file: bad after 30 identical readings
+            emu.runner.write("y1_sp", 6.5)
+            # frozen_cycles = 3 in the shipped file: bad after 3 identical readings while the
+            # model says y1 should have moved 1 % of its range (the pumps answer the step)
             await until(lambda: "signal:y1" in gw.loop.faults.active, 3, "frozen y1")
             assert "frozen at" in gw.loop.faults.active["signal:y1"][0]
             emu.clear("all")
