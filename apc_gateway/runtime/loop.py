@@ -291,7 +291,7 @@ class ControlLoop:
             except FieldbusError as exc:
                 st.last_error = f"write failed: {exc}"
                 self.faults.raise_("write", f"write failed: {exc}")
-                self._on_comm_loss()
+                self._on_comm_loss(counted=False)
             except ValueError as exc:  # InvalidCommandError: nothing was sent
                 st.last_error = f"write refused: {exc}"
                 self.faults.raise_("write", f"write refused before sending: {exc}")
@@ -303,8 +303,12 @@ class ControlLoop:
         self.persistence.maybe_save(st.cycles)
 
     # ---------------------------------------------------------------- pieces
-    def _on_comm_loss(self) -> None:
-        changed, reason = self.modes.observe(inputs_good=False, comm_ok=False)
+    def _on_comm_loss(self, *, counted: bool = True) -> None:
+        """A read (``counted``: the cycle is not accounted yet) or a write failed."""
+        if counted:
+            changed, reason = self.modes.observe(inputs_good=False, comm_ok=False)
+        else:
+            changed, reason = self.modes.write_failed()
         if changed:
             self._set_mode(self.modes.mode, reason)
         self.mode_register.link_lost()
@@ -355,7 +359,7 @@ class ControlLoop:
         checked = self.measurements.check(
             reading,
             reading.finished * self.speed,  # rate limits are per plant second
-            self._applied_fraction(reading),
+            self._applied(reading),
             ctrl.predict_output() if ctrl is not None else None,
             self._coasted + 1,
         )
@@ -375,14 +379,6 @@ class ControlLoop:
         if bad.any():
             st.last_error = "bad measurement"
         return y, bad
-
-    def _applied_fraction(self, reading: Reading) -> np.ndarray | None:
-        u = self._applied(reading)
-        if u is None:
-            return None
-        lo = np.array([r[0] for r in self._u_ranges])
-        hi = np.array([r[1] for r in self._u_ranges])
-        return (u - lo) / (hi - lo)
 
     def _handle_mode_register(self, reading: Reading, good: bool) -> None:
         if self.plan.mode is None:
