@@ -44,7 +44,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any, TypeVar
 
-__all__ = ["Smoke", "SmokeError", "main"]
+__all__ = ["Smoke", "SmokeError", "loop_file", "main"]
 
 ROOT = Path(__file__).resolve().parents[2]
 UNIT = "apc-gateway@quadtank.service"
@@ -79,6 +79,19 @@ def run(argv: list[str], *, timeout: float = 120, check: bool = True) -> str:
     if check and proc.returncode != 0:
         raise SmokeError(f"{' '.join(argv[:4])}...: exit {proc.returncode}: {proc.stderr[-800:]}")
     return proc.stdout
+
+
+def loop_file(modbus_port: int, zenoh_port: int) -> str:
+    """``configs/quadtank-modbus.toml`` with the emulator's and Zenoh's ports replaced."""
+    text = (ROOT / "configs" / "quadtank-modbus.toml").read_text()
+    for old, new in (
+        ("port = 5020\n", f"port = {modbus_port}\n"),
+        ('"tcp/127.0.0.1:7447"', f'"tcp/127.0.0.1:{zenoh_port}"'),
+    ):
+        if text.count(old) != 1:
+            raise SmokeError(f"configs/quadtank-modbus.toml: expected one {old!r}")
+        text = text.replace(old, new)
+    return text
 
 
 class Smoke:
@@ -188,15 +201,7 @@ class Smoke:
     def boot(self) -> None:
         """Start the container with /sbin/init; the loop file and the emulator's ports."""
         tmp = Path(self._tmp.name)
-        text = (ROOT / "configs" / "quadtank-modbus.toml").read_text()
-        for old, new in (
-            ("port = 5020\n", f"port = {self.modbus_port}\n"),
-            ('"tcp/127.0.0.1:7447"', f'"tcp/127.0.0.1:{self.zenoh_port}"'),
-        ):
-            if text.count(old) != 1:
-                raise SmokeError(f"configs/quadtank-modbus.toml: expected one {old!r}")
-            text = text.replace(old, new)
-        (tmp / "quadtank.toml").write_text(text)
+        (tmp / "quadtank.toml").write_text(loop_file(self.modbus_port, self.zenoh_port))
         (tmp / "ports.conf").write_text(
             "[Service]\n"
             f'Environment="EMULATOR_ARGS=--modbus 127.0.0.1:{self.modbus_port} '
@@ -393,6 +398,8 @@ class Smoke:
             40,
         )
         restarted = round(time.monotonic() - t_fault, 1)
+        # what the PLC did meanwhile (its own rule: AUTO and a stale heartbeat -> safe output)
+        silent = self.plant()
         self.ctl({"clear": "silence"})
         gw = self.wait(
             "the restarted instance READY",
@@ -402,7 +409,13 @@ class Smoke:
             ),
             90,
         )
-        self.report["watchdog"] = {"fired_after_s": fired, "restart_after_s": restarted, **gw}
+        self.report["watchdog"] = {
+            "fired_after_s": fired,
+            "restart_after_s": restarted,
+            "plc_during_silence": {k: silent[k] for k in ("mode_request", "v1", "v2")}
+            | {"shed": silent["fallback_active"]},
+            **gw,
+        }
         self.check("watchdog fired 10-16 s after the PLC went silent", 9.5 <= fired <= 16, fired)
         self.check(
             "the instance was restarted (NRestarts + 1, a new process)",

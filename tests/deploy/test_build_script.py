@@ -1,4 +1,4 @@
-"""deploy/container/build.sh decides base, format and arguments right (a recording engine).
+"""The deploy scripts without an engine: build.sh's choices (a recording engine), smoke.py's.
 
 A fake ``podman``/``docker`` on PATH records every call and answers like the real one
 (image present or not, pull refused as without a registry, the built image's health
@@ -188,7 +188,45 @@ def test_a_missing_ca_bundle_is_named(tmp_path):
 
 
 def test_the_scripts_are_executable_and_parse():
-    for script in (BUILD, ROOT / "deploy" / "container" / "make-base.sh"):
+    for script in (BUILD, ROOT / "deploy/container/make-base.sh", ROOT / "deploy/systemd/smoke.py"):
         assert os.access(script, os.X_OK), f"{script} is not executable"
-        proc = subprocess.run(["bash", "-n", str(script)], capture_output=True, text=True)
-        assert proc.returncode == 0, proc.stderr
+        if script.suffix == ".sh":
+            proc = subprocess.run(["bash", "-n", str(script)], capture_output=True, text=True)
+            assert proc.returncode == 0, proc.stderr
+
+
+def _smoke_module():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("smoke", ROOT / "deploy/systemd/smoke.py")
+    assert spec and spec.loader
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_systemd_smoke_loop_file_is_the_shipped_one_on_other_ports(tmp_path):
+    from apc_gateway.config import load_loop_config
+
+    smoke = _smoke_module()
+    path = tmp_path / "quadtank.toml"
+    path.write_text(smoke.loop_file(41234, 41235))
+    mine = load_loop_config(path).model_dump()
+    shipped = load_loop_config(ROOT / "configs" / "quadtank-modbus.toml").model_dump()
+    assert mine["plant"].pop("port") == 41234 and shipped["plant"].pop("port") == 5020
+    assert mine["telemetry"].pop("listen") == ["tcp/127.0.0.1:41235"]
+    shipped["telemetry"].pop("listen")
+    assert mine == shipped
+
+
+def test_systemd_smoke_names_a_missing_podman(tmp_path):
+    (tmp_path / "bin").mkdir()
+    proc = subprocess.run(
+        [str(_tools_dir(tmp_path) / "python3"), str(ROOT / "deploy/systemd/smoke.py")],
+        env={"PATH": str(_tools_dir(tmp_path)), "HOME": str(tmp_path)},
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert proc.returncode == 2
+    assert proc.stderr == "smoke: podman not found: apt-get install podman\n"

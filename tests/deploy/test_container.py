@@ -349,6 +349,30 @@ def test_compose_stack_tracks_hands_back_on_podman_stop_and_warm_starts(image, t
         assert abs(after["v1"] - before["v1"]) < 0.3 and abs(after["v2"] - before["v2"]) < 0.3
         assert after["v1_applied"] == pytest.approx(after["v1"], abs=1e-6)
 
+        # start-up time: the stopped gateway container started again, the plant running
+        readies = logs(gw).count("had a good cycle: ready")
+        t_start = time.monotonic()
+        podman("start", gw)
+        wait_for(
+            "READY after podman start",
+            lambda: logs(gw).count("had a good cycle: ready") > readies,
+            60,
+            every=0.05,
+        )
+        start_ready_s = time.monotonic() - t_start
+        wait_for(
+            "healthy after podman start",
+            lambda: podman("healthcheck", "run", gw, check=False).returncode == 0,
+            30,
+            every=0.05,
+        )
+        start_healthy_s = time.monotonic() - t_start
+        say(
+            f"start-up: podman start -> first good cycle {start_ready_s:.2f} s, "
+            f"healthcheck passes {start_healthy_s:.2f} s"
+        )
+        assert start_ready_s < 20
+
         # a second run on the same state volume: new containers, warm start
         down = subprocess.run(
             [*base, "down"], env=env, capture_output=True, text=True, timeout=120, check=False
@@ -407,6 +431,7 @@ def test_systemd_units_under_systemd_in_a_container(tmp_path):
     assert r["stop"]["after"]["v1"] == pytest.approx(r["stop"]["before"]["v1"], abs=0.3)
     assert 9.5 <= r["watchdog"]["fired_after_s"] <= 16
     assert r["journal_counts"]["stop: wrote mode = 1"] >= 2
+    say(f"watchdog: {r['watchdog']}")
     for line in r["journal_audit"]:
         say(f"journal: {line}")
     assert podman("container", "exists", name, check=False).returncode == 1
