@@ -1,7 +1,7 @@
 # The quadruple-tank emulator (a Modbus TCP "PLC") and the gateway controlling it.
 #
 #   deploy/container/build.sh                                   # the image, HEALTHCHECK kept
-#   podman-compose -p apc-gateway-demo -f deploy/container/compose.yaml up -d
+#   podman-compose -p apc-gateway-demo -f deploy/container/compose.yaml up -d --no-build
 #   docker compose -f deploy/container/compose.yaml up -d       (Docker's compose plugin)
 #
 # Build the image with build.sh first and start without --build: podman-compose builds in
