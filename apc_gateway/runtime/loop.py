@@ -15,6 +15,7 @@ import asyncio
 import contextlib
 import logging
 import math
+from collections import deque
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -136,7 +137,15 @@ class ControlLoop:
         self.setpoints = Setpoints(config, self.plan, self.faults, self.event, self.clock.now)
         self._u_ranges = [i.range for i in config.inputs]
         self._u_last: np.ndarray | None = None  # last input the plant was given by us
+        # the inputs written in the last cycles, newest last (a frozen sensor's HOLD value)
+        self._u_recent: deque[np.ndarray] = deque(maxlen=64)
+        self._hold_from: np.ndarray | None = None
         self._safe = np.array([i.safe for i in config.inputs])
+        self._T = config.period_s
+        self._last_read: float | None = None  # plant time of the last reading
+        self._rate_steps = np.array(  # largest move per period of each input
+            [np.inf if i.rate_max is None else i.rate_max * config.period_s for i in config.inputs]
+        )
         self._heartbeat = 0
         self._ack_seen: float | None = None
         self._resync = 0
@@ -288,6 +297,7 @@ class ControlLoop:
                 self.faults.clear("write")
                 if u is not None:
                     self._u_last = u
+                    self._u_recent.append(u)
             except FieldbusError as exc:
                 st.last_error = f"write failed: {exc}"
                 self.faults.raise_("write", f"write failed: {exc}")
@@ -355,10 +365,17 @@ class ControlLoop:
     def _validate(self, reading: Reading) -> tuple[np.ndarray, np.ndarray]:
         """Judge the outputs; return their values and a BAD mask, both ``(r,)``."""
         st = self.status
-        ctrl = None if self._gap else self.controller
+        t = reading.finished * self.speed  # plant seconds: rate limits are per plant second
+        # the model predicts one period ahead: a reading that came much earlier or later
+        # (missed slots of an overloaded host) cannot be judged against it
+        on_time = (
+            self._last_read is not None and abs(t - self._last_read - self._T) <= 0.5 * self._T
+        )
+        self._last_read = t
+        ctrl = None if self._gap or not on_time else self.controller
         checked = self.measurements.check(
             reading,
-            reading.finished * self.speed,  # rate limits are per plant second
+            t,
             self._applied(reading),
             ctrl.predict_output() if ctrl is not None else None,
             self._coasted + 1,
@@ -480,6 +497,14 @@ class ControlLoop:
             if applied is not None
             else (self._u_last if self._u_last is not None else self._initial_inputs())
         )
+        if not bad.any():
+            self._hold_from = None
+        elif self._hold_from is None and (since := self.measurements.frozen_since()):
+            # the readings of the last `since` cycles were the stuck value: the commands
+            # computed from them are not "the last good output"
+            back = min(since, len(self._u_recent))
+            if back:
+                self._hold_from = self._u_recent[-back].copy()
         if bad.any():  # no step and no adaptation on bad data; the last output is held
             if applied is not None and not self.measurements.any_frozen():
                 self._coast(y, bad, u_now)
@@ -527,9 +552,17 @@ class ControlLoop:
             writes[name] = value
 
     def _hold_value(self) -> np.ndarray:
-        if self.config.mode.hold_output == "last" and self._u_last is not None:
+        """The HOLD output, approached from the last written one at the inputs' rate limits."""
+        if self.config.mode.hold_output == "last" and self._hold_from is not None:
+            target = self._hold_from  # from before a frozen sensor's stuck readings
+        elif self.config.mode.hold_output == "last" and self._u_last is not None:
             return self._u_last.copy()
-        return self._safe.copy()
+        else:
+            target = self._safe
+        if self._u_last is None:
+            return target.copy()
+        step = self._rate_steps
+        return np.clip(target, self._u_last - step, self._u_last + step)
 
     def _initial_inputs(self) -> np.ndarray:
         return np.array(

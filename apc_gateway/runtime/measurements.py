@@ -158,6 +158,10 @@ class Measurements:
         """Whether an output reads frozen now (the readings before it were the stuck value)."""
         return any(v.frozen for v in self.validators)
 
+    def frozen_since(self) -> int:
+        """Cycles since the oldest stuck reading of the frozen outputs (0: none frozen)."""
+        return max((v.frozen_for for v in self.validators if v.frozen), default=0)
+
     def latched(self) -> dict[str, str]:
         """Output name -> why it is latched, for the latched outputs."""
         return {n: v.latched for n, v in zip(self.names, self.validators, strict=True) if v.latched}

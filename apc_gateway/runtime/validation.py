@@ -81,6 +81,8 @@ class SignalValidator:
         self._run_motion = 0.0
         self.frozen = False
         """Whether the last reading was judged frozen (its recent history is the stuck value)."""
+        self.frozen_for = 0
+        """Cycles the current identical run has lasted (readings after its first)."""
 
     @property
     def last_good(self) -> tuple[float, float] | None:
@@ -131,6 +133,7 @@ class SignalValidator:
         c = self.check
         frozen = self._frozen(v, t, motion)
         self.frozen = frozen is not None
+        self.frozen_for = self._run_count
         if not c.low <= v <= c.high:
             return SignalValue(
                 v, Quality.BAD, f"{self.name}: {v:g} outside the range [{c.low:g}, {c.high:g}]"

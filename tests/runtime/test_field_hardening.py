@@ -409,3 +409,37 @@ async def test_a_stuck_sensor_that_comes_back_is_good_again_within_two_periods()
     plc.override.clear()  # the transmitter answers again: the level has moved meanwhile
     await run(loop, plc, clock, 2)
     assert loop.status.quality["y1"] == "GOOD", loop.status.latched
+
+
+async def test_missed_slots_of_an_overloaded_host_are_not_suspect_measurements():
+    loop, plc, sink, clock = tank_loop()
+    await auto(loop, plc, clock)
+    plc.registers["y1:sp"] = 7.5  # a large step: the levels move fast
+    await run(loop, plc, clock, 3)
+    for _ in range(10):  # the host stalls: every reading comes four periods after the last
+        clock.time = plc.time
+        await loop.cycle()
+        plc.advance(4 * loop.config.period_s)
+    assert loop.status.mode is Mode.AUTO and not loop.status.latched
+    assert not any("suspect" in e["message"] for e in sink.events if e["kind"] == "fault")
+
+
+async def test_a_frozen_sensor_holds_the_output_from_before_its_stuck_readings_at_the_rate():
+    loop, plc, _sink, clock = tank_loop()
+    await auto(loop, plc, clock)
+    plc.registers["y1:sp"] = 7.5
+    await run(loop, plc, clock, 2)
+    t_stuck = plc.time
+    prev = plc.u.copy()
+    plc.override["y1"] = plc.y[0]  # stuck while the loop drives the pumps up
+    await run(loop, plc, clock, 30)
+    assert loop.status.mode is Mode.HOLD
+    # the command computed from the first stuck reading (still the true level), not the
+    # ramp the repeated readings caused
+    first = commands_since(plc, t_stuck)[0]
+    np.testing.assert_allclose(plc.u, [first["v1"], first["v2"]], atol=1e-12)
+    assert plc.u[0] < max(w["v1"] for w in commands_since(plc, t_stuck)) - 0.5
+    for w in commands_since(plc, t_stuck):
+        step = np.abs(np.array([w["v1"], w["v2"]]) - prev)
+        assert (step <= 1.0 + 1e-9).all(), (w, prev)  # rate_max 1 V/s at T = 1 s
+        prev = np.array([w["v1"], w["v2"]])
