@@ -109,6 +109,14 @@ def _sink_key(site: str, t: TelemetryConfig, config_file: str | None) -> tuple[o
     return (site, t.mode, tuple(t.connect), tuple(t.listen), t.multicast_scouting, config_file)
 
 
+def _config_file(t: TelemetryConfig, base: Path) -> str | None:
+    """The loop file's ``telemetry.config_file``, resolved against its directory."""
+    if t.config_file is None:
+        return None
+    path = Path(t.config_file)
+    return str(path if path.is_absolute() else base / path)
+
+
 def build_sinks(
     configs: Sequence[LoopConfig], base_dirs: Sequence[Path] | None = None
 ) -> dict[str, TelemetrySink]:
@@ -125,6 +133,11 @@ def build_sinks(
     sinks: dict[tuple[object, ...], TelemetrySink] = {}
     by_loop: dict[str, TelemetrySink] = {}
     dirs = list(base_dirs) if base_dirs is not None else [Path()] * len(configs)
+    replay: dict[tuple[object, ...], tuple[int, int]] = {}  # the largest of the loops sharing it
+    for cfg, base in zip(configs, dirs, strict=True):
+        key = _sink_key(cfg.site, cfg.telemetry, _config_file(cfg.telemetry, base))
+        t, e = replay.get(key, (0, 0))
+        replay[key] = (max(t, cfg.telemetry.replay_telemetry), max(e, cfg.telemetry.replay_events))
     try:
         for cfg, base in zip(configs, dirs, strict=True):
             t = cfg.telemetry
@@ -133,10 +146,7 @@ def build_sinks(
                     _log.warning("%s: commands are enabled but telemetry is not", cfg.name)
                 by_loop[cfg.name] = NullSink()
                 continue
-            config_file = None
-            if t.config_file is not None:
-                path = Path(t.config_file)
-                config_file = str(path if path.is_absolute() else base / path)
+            config_file = _config_file(t, base)
             key = _sink_key(cfg.site, t, config_file)
             if key not in sinks:
                 from apc_gateway.telemetry.zenoh_sink import ZenohSettings, ZenohSink
@@ -151,7 +161,12 @@ def build_sinks(
                     site=cfg.site,
                     config_file=config_file,
                 )
-                sinks[key] = ZenohSink(settings, queue_size=t.queue_size)
+                sinks[key] = ZenohSink(
+                    settings,
+                    queue_size=t.queue_size,
+                    replay_telemetry=replay[key][0],
+                    replay_events=replay[key][1],
+                )
             by_loop[cfg.name] = sinks[key]
     except BaseException:
         for sink in sinks.values():

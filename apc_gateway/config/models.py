@@ -406,6 +406,8 @@ class TelemetryConfig(_Model):
     listen: Annotated[list[Endpoint], Field(max_length=16)] = ["tcp/127.0.0.1:7447"]
     multicast_scouting: bool = False
     queue_size: Annotated[int, Field(ge=1, le=1_000_000)] = 1000
+    replay_telemetry: Annotated[int, Field(ge=0, le=100_000)] = 300
+    replay_events: Annotated[int, Field(ge=0, le=100_000)] = 256
     config_file: FilePath | None = None
     commands: CommandsConfig = CommandsConfig()
 

@@ -15,7 +15,11 @@ in the loop file); when off the loop does not even subscribe.
 =====================  ===============================================================
 
 Every payload may also carry ``"id"`` (a string of at most 64 printable characters),
-echoed in the events so that a client can match its command to the outcome. Anything
+echoed in the events so that a client can match its command to the outcome (also in
+``command_rejected`` when the payload is a JSON object with a valid ``id``), and ``"by"``
+(the same form): who the client says the operator is (the HMI's logged-in user, the
+console's ``user@host``), echoed as ``data.by`` for the audit trail; like ``source`` it
+is declared by the sender, not authenticated. Anything
 else is rejected: an unknown command or field, malformed or non-UTF-8 JSON, a payload over
 :data:`MAX_PAYLOAD_BYTES`, a duplicated field, a value of the wrong type.
 
@@ -67,6 +71,7 @@ __all__ = [
     "SetpointCommand",
     "SetpointOverrides",
     "parse_command",
+    "salvage_ids",
 ]
 
 _log = logging.getLogger(__name__)
@@ -82,10 +87,10 @@ MAX_PENDING: Final = 16
 
 _MAX_ID_LEN: Final = 64
 _FIELDS: Final[Mapping[str, frozenset[str]]] = {
-    "mode": frozenset({"mode", "id"}),
-    "setpoint": frozenset({"output", "value", "id"}),
-    "reset_covariance": frozenset({"id"}),
-    "ack": frozenset({"output", "id"}),
+    "mode": frozenset({"mode", "id", "by"}),
+    "setpoint": frozenset({"output", "value", "id", "by"}),
+    "reset_covariance": frozenset({"id", "by"}),
+    "ack": frozenset({"output", "id", "by"}),
 }
 
 EventFn = Callable[[str, str, str, Mapping[str, Any]], None]
@@ -105,11 +110,12 @@ class ModeCommand:
 
     mode: Mode
     id: str | None = None
+    by: str | None = None
     name: ClassVar[str] = "mode"
 
     def data(self) -> dict[str, Any]:
         """The command's fields for an event."""
-        return {"command": self.name, "mode": self.mode.name, "id": self.id}
+        return {"command": self.name, "mode": self.mode.name, "id": self.id, "by": self.by}
 
     def describe(self) -> str:
         """One line for a human."""
@@ -124,11 +130,18 @@ class SetpointCommand:
     index: int
     value: float
     id: str | None = None
+    by: str | None = None
     name: ClassVar[str] = "setpoint"
 
     def data(self) -> dict[str, Any]:
         """The command's fields for an event."""
-        return {"command": self.name, "output": self.output, "value": self.value, "id": self.id}
+        return {
+            "command": self.name,
+            "output": self.output,
+            "value": self.value,
+            "id": self.id,
+            "by": self.by,
+        }
 
     def describe(self) -> str:
         """One line for a human."""
@@ -140,11 +153,12 @@ class ResetCovarianceCommand:
     """``cmd/reset_covariance``: reset the estimator's covariance now."""
 
     id: str | None = None
+    by: str | None = None
     name: ClassVar[str] = "reset_covariance"
 
     def data(self) -> dict[str, Any]:
         """The command's fields for an event."""
-        return {"command": self.name, "id": self.id}
+        return {"command": self.name, "id": self.id, "by": self.by}
 
     def describe(self) -> str:
         """One line for a human."""
@@ -157,11 +171,12 @@ class AckCommand:
 
     output: str | None = None
     id: str | None = None
+    by: str | None = None
     name: ClassVar[str] = "ack"
 
     def data(self) -> dict[str, Any]:
         """The command's fields for an event."""
-        return {"command": self.name, "output": self.output, "id": self.id}
+        return {"command": self.name, "output": self.output, "id": self.id, "by": self.by}
 
     def describe(self) -> str:
         """One line for a human."""
@@ -252,13 +267,39 @@ def _decode(payload: bytes) -> dict[str, Any]:
     return doc
 
 
-def _request_id(doc: Mapping[str, Any]) -> str | None:
-    rid = doc.get("id")
+def _request_id(doc: Mapping[str, Any], field: str = "id") -> str | None:
+    rid = doc.get(field)
     if rid is None:
         return None
     if not isinstance(rid, str) or not 0 < len(rid) <= _MAX_ID_LEN or not rid.isprintable():
-        raise CommandError(f"id must be a string of 1..{_MAX_ID_LEN} printable characters")
+        raise CommandError(f"{field} must be a string of 1..{_MAX_ID_LEN} printable characters")
     return rid
+
+
+def salvage_ids(payload: bytes) -> tuple[str | None, str | None]:
+    """The ``id`` and ``by`` of a payload that failed validation, where they are valid.
+
+    Parameters
+    ----------
+    payload : bytes
+
+    Returns
+    -------
+    (id, by) : (str or None, str or None)
+        ``None`` for a field that is absent, invalid, or in a payload that is not a JSON
+        object (a rejection of such a payload cannot be matched to its request).
+    """
+    try:
+        doc = _decode(payload)
+    except CommandError:
+        return None, None
+    out: list[str | None] = []
+    for field in ("id", "by"):
+        try:
+            out.append(_request_id(doc, field))
+        except CommandError:
+            out.append(None)
+    return out[0], out[1]
 
 
 def _number(value: Any, what: str) -> float:
@@ -303,6 +344,7 @@ def parse_command(name: str, payload: bytes, rules: CommandRules) -> Command:
         allowed = ", ".join(sorted(_FIELDS[name]))
         raise CommandError(f"unknown field {_short(unknown[0])} in {name} (fields: {allowed})")
     rid = _request_id(doc)
+    by = _request_id(doc, "by")
     if name == "mode":
         if "mode" not in doc:
             raise CommandError("missing field 'mode'")
@@ -318,7 +360,7 @@ def parse_command(name: str, payload: bytes, rules: CommandRules) -> Command:
                 f"mode {mode.name} is not allowed by telemetry.commands.allowed_modes "
                 f"(allowed: {allowed})"
             )
-        return ModeCommand(mode=mode, id=rid)
+        return ModeCommand(mode=mode, id=rid, by=by)
     if name == "setpoint":
         for field in ("output", "value"):
             if field not in doc:
@@ -335,15 +377,15 @@ def parse_command(name: str, payload: bytes, rules: CommandRules) -> Command:
             raise CommandError(
                 f"value {value:g} is outside the setpoint range [{lo:g}, {hi:g}] of {output}"
             )
-        return SetpointCommand(output=output, index=index, value=value, id=rid)
+        return SetpointCommand(output=output, index=index, value=value, id=rid, by=by)
     if name == "ack":
         output = doc.get("output")
         if output is not None and (not isinstance(output, str) or output not in rules.outputs):
             raise CommandError(
                 f"unknown output {_short(output)} (outputs: {', '.join(rules.outputs)})"
             )
-        return AckCommand(output=output, id=rid)
-    return ResetCovarianceCommand(id=rid)
+        return AckCommand(output=output, id=rid, by=by)
+    return ResetCovarianceCommand(id=rid, by=by)
 
 
 # --------------------------------------------------------------------------------------
@@ -430,7 +472,7 @@ class CommandInbox:
             if len(self._queue) >= self._max_pending:
                 raise CommandError(f"{self._max_pending} commands already wait for the next cycle")
         except CommandError as exc:
-            self._reject(name, str(exc), src)
+            self._reject(name, str(exc), src, payload)
             return
         self._queue.append(AcceptedCommand(command, source))
         self.accepted += 1
@@ -443,9 +485,10 @@ class CommandInbox:
             {**command.data(), "source": src},
         )
 
-    def _reject(self, name: str, reason: str, source: str | None) -> None:
+    def _reject(self, name: str, reason: str, source: str | None, payload: bytes = b"") -> None:
         self.rejected += 1
         self._rejected_in_a_row += 1
+        rid, by = salvage_ids(payload) if isinstance(payload, bytes | bytearray) else (None, None)
         shown = _short(name)
         if self._rejected_in_a_row == 1:  # on the edge: a flood of bad commands logs once
             _log.warning("command %s rejected (source %s): %s", shown, source or "unknown", reason)
@@ -457,7 +500,7 @@ class CommandInbox:
             "command_rejected",
             "warning",
             f"command {shown} rejected: {reason}",
-            {"command": name[:64], "reason": reason, "source": source},
+            {"command": name[:64], "reason": reason, "source": source, "id": rid, "by": by},
         )
 
     def drain(self) -> list[AcceptedCommand]:

@@ -29,6 +29,7 @@ from apc_gateway.control.errors import ControlError
 from apc_gateway.fieldbus.base import FieldbusAdapter, FieldbusError, Quality, Reading
 from apc_gateway.telemetry.base import NullSink, TelemetrySink
 
+from .audit import audit_record, command_who, log_audit
 from .clock import Clock, MonotonicClock
 from .commands import AckCommand, CommandInbox, ModeCommand, SetpointCommand
 from .controller_factory import build_controller
@@ -163,21 +164,32 @@ class ControlLoop:
 
     # ------------------------------------------------------------------ events
     def event(self, kind: str, severity: str, message: str, data: Mapping[str, Any]) -> None:
-        """Publish one event on the loop's event channel (never blocks)."""
+        """Publish one event on the loop's event channel (never blocks).
+
+        An audit event (:data:`~apc_gateway.runtime.audit.AUDIT_KINDS`) is also written to
+        the journal as a structured record (:func:`~apc_gateway.runtime.audit.log_audit`).
+        """
+        now = self.clock.wall()
+        payload = dict(data)
+        if kind.startswith("command_") and "who" not in payload:
+            payload["who"] = command_who(payload.get("by"), payload.get("source"))
+        record = audit_record(self.config.site, self.name, now, kind, message, payload)
+        if record is not None:
+            log_audit(record)
         # The sink stamps schema, site, loop and sequence number.
         self.sink.publish_event(
             self.name,
-            {
-                "time": self.clock.wall(),
-                "kind": kind,
-                "severity": severity,
-                "message": message,
-                "data": dict(data),
-            },
+            {"time": now, "kind": kind, "severity": severity, "message": message, "data": payload},
         )
 
-    def _set_mode(self, mode: Mode, reason: str, *, planned: bool = False) -> None:
-        """Change mode; an automatic change (not requested, not planned) is a WARNING."""
+    def _set_mode(
+        self, mode: Mode, reason: str, *, planned: bool = False, who: str | None = None
+    ) -> None:
+        """Change mode; an automatic change (not requested, not planned) is a WARNING.
+
+        ``who`` asked for it (audit trail): default ``"PLC register"`` for a request,
+        ``"gateway"`` for the loop's own decisions.
+        """
         old = self.status.mode
         if mode == old:
             return
@@ -195,7 +207,12 @@ class ControlLoop:
             "mode_change",
             "info" if requested else "warning",
             f"mode {old.name} -> {mode.name}: {reason}",
-            {"from": old.name, "to": mode.name, "reason": reason},
+            {
+                "from": old.name,
+                "to": mode.name,
+                "reason": reason,
+                "who": who or ("PLC register" if "request" in reason else "gateway"),
+            },
         )
         if mode == Mode.AUTO and self.controller is not None:
             self.controller.begin_bumpless_transfer(self.config.mode.bumpless_cycles)
@@ -341,22 +358,44 @@ class ControlLoop:
             v = 0.0
         self._ack_seen = v
 
-    def acknowledge(self, output: str | None, source: str) -> list[str]:
+    def acknowledge(
+        self, output: str | None, source: str, *, who: str | None = None, rid: str | None = None
+    ) -> list[str]:
         """Accept latched measurements as they read now (one output, or all).
+
+        Parameters
+        ----------
+        output : str or None
+            One output, or every latched one.
+        source : str
+            The path: ``"ack register"`` or ``"command"``.
+        who : str, optional
+            Who asked (audit trail; default: `source`).
+        rid : str, optional
+            The command's ``id``.
 
         Returns
         -------
         list of str
             The outputs that were latched.
         """
+        latched = dict(self.measurements.latched())
         released = self.measurements.acknowledge(output)
         names = ", ".join(released) or "nothing latched"
-        _log.warning("%s: acknowledged by %s: %s", self.name, source, names)
+        _log.warning("%s: acknowledged by %s: %s", self.name, who or source, names)
         self.event(
             "acknowledged",
             "warning",
             f"latched measurements acknowledged by {source}: {names}",
-            {"outputs": released, "source": source},
+            {
+                "outputs": released,
+                "source": source,
+                "who": who or source,
+                "requested": output,
+                "latched": {k: v for k, v in latched.items() if k in released},
+                "values": {k: self.status.y.get(k) for k in released},
+                "id": rid,
+            },
         )
         if released:
             self._gap = True  # the controller restarts from the acknowledged values
@@ -415,7 +454,11 @@ class ControlLoop:
             if isinstance(cmd, ModeCommand):  # the PLC mode register's path
                 changed, reason = self.modes.request(cmd.mode, inputs_good=self.status.inputs_good)
                 if changed:
-                    self._set_mode(cmd.mode, "operator request (command)")
+                    self._set_mode(
+                        cmd.mode,
+                        "operator request (command)",
+                        who=command_who(cmd.by, accepted.source or None),
+                    )
                     self.mode_register.assert_next = True  # show it in the PLC's register
                     self.commands.applied(accepted, f"mode is {cmd.mode.name}")
                 elif cmd.mode == self.status.mode:
@@ -423,11 +466,18 @@ class ControlLoop:
                 else:
                     self.commands.not_applied(accepted, reason)
             elif isinstance(cmd, SetpointCommand):
-                text = self.setpoints.command(cmd.index, cmd.value)
+                text = self.setpoints.command(
+                    cmd.index, cmd.value, who=command_who(cmd.by, accepted.source or None)
+                )
                 self.status.ysp = self.setpoints.as_dict()
                 self.commands.applied(accepted, f"{text} (until its PLC register changes)")
             elif isinstance(cmd, AckCommand):
-                released = self.acknowledge(cmd.output, "command")
+                released = self.acknowledge(
+                    cmd.output,
+                    "command",
+                    who=command_who(cmd.by, accepted.source or None),
+                    rid=cmd.id,
+                )
                 self.commands.applied(accepted, f"released: {', '.join(released) or 'none'}")
             elif self.controller is None:
                 self.commands.not_applied(
@@ -530,7 +580,10 @@ class ControlLoop:
             else:  # MANUAL (the HMI drives the commands) and MONITOR: learn from the plant
                 u = u_now
                 ctrl.track(y, u, adapt=adapt)
-                u = None if mode == Mode.MONITOR else u
+                if mode == Mode.MONITOR:
+                    if applied is not None:  # show what the plant has (read-back)
+                        self.status.u = dict(zip(self.plan.inputs, applied.tolist(), strict=True))
+                    u = None
         except ControlError as exc:  # cannot happen with validated data; never write from it
             self.faults.raise_("controller", f"controller refused the sample: {exc}")
             self._gap = True

@@ -93,7 +93,7 @@ class ModeRegister:
                 "mode_request_refused",
                 "warning",
                 f"mode register holds {value!r}, not a known mode code",
-                {"value": value},
+                {"value": value, "current": machine.mode.name, "who": "PLC register"},
             )
             self.assert_next = True
             return None, ""
@@ -102,7 +102,17 @@ class ModeRegister:
         if changed:
             return requested, "operator request"
         if requested != machine.mode:
-            self._event("mode_request_refused", "warning", reason, {"requested": requested.name})
+            self._event(
+                "mode_request_refused",
+                "warning",
+                reason,
+                {
+                    "requested": requested.name,
+                    "current": machine.mode.name,
+                    "reason": reason,
+                    "who": "PLC register",
+                },
+            )
             self.assert_next = True  # show the operator the mode the loop is really in
         return None, ""
 
@@ -116,7 +126,12 @@ class ModeRegister:
                 "warning",
                 f"mode register holds {value!r} after the communication loss, not a known "
                 f"mode code: {machine.mode.name} written back",
-                {"value": value, "during_outage": True},
+                {
+                    "value": value,
+                    "during_outage": True,
+                    "current": machine.mode.name,
+                    "who": "PLC register",
+                },
             )
             return None, ""
         if requested == Mode.AUTO and machine.mode != Mode.AUTO:
@@ -125,16 +140,27 @@ class ModeRegister:
                 "warning",
                 "AUTO was written during the communication loss: not taken; write AUTO "
                 f"again now that the link is back (mode stays {machine.mode.name})",
-                {"requested": "AUTO", "during_outage": True},
+                {
+                    "requested": "AUTO",
+                    "during_outage": True,
+                    "current": machine.mode.name,
+                    "who": "PLC register",
+                },
             )
             return None, ""
+        current = machine.mode.name
         changed, reason = machine.request(requested, inputs_good=inputs_good)
         if changed:
             self._event(
                 "mode_request_honoured",
                 "warning",
                 f"{requested.name} was written during the communication loss: honoured",
-                {"requested": requested.name, "during_outage": True},
+                {
+                    "requested": requested.name,
+                    "during_outage": True,
+                    "current": current,
+                    "who": "PLC register",
+                },
             )
             return requested, "operator request (written during the communication loss)"
         if requested != machine.mode:
@@ -142,7 +168,13 @@ class ModeRegister:
                 "mode_request_refused",
                 "warning",
                 f"{requested.name} written during the communication loss: {reason}",
-                {"requested": requested.name, "during_outage": True},
+                {
+                    "requested": requested.name,
+                    "during_outage": True,
+                    "current": machine.mode.name,
+                    "reason": reason,
+                    "who": "PLC register",
+                },
             )
         return None, ""
 

@@ -48,6 +48,31 @@ def telemetry_record(loop: ControlLoop, have_reading: bool) -> dict[str, Any]:
     }
 
 
+def _limits(loop: ControlLoop) -> dict[str, Any]:
+    """Units and limits of the loop's signals (from its loop file)."""
+    cfg = loop.config
+    return {
+        "outputs": {
+            o.name: {
+                "unit": o.unit,
+                "range": list(o.range),
+                "setpoint_range": list(o.setpoint_range or o.range),
+                "max_rate": o.max_rate,
+            }
+            for o in cfg.outputs
+        },
+        "inputs": {
+            i.name: {
+                "unit": i.unit,
+                "range": list(i.range),
+                "rate_max": i.rate_max,
+                "safe": i.safe,
+            }
+            for i in cfg.inputs
+        },
+    }
+
+
 def snapshot(loop: ControlLoop) -> dict[str, Any]:
     """Current state and model of a loop (the answer of the state query)."""
     st = loop.status
@@ -72,6 +97,15 @@ def snapshot(loop: ControlLoop) -> dict[str, Any]:
         "y": dict(st.y),
         "ysp": dict(st.ysp),
         "u": dict(st.u),
+        "quality": dict(st.quality),
+        "inputs_good": st.inputs_good,
+        "period_s": loop.config.period_s,
+        "speed": loop.speed,
+        "commands": {
+            "enabled": loop.commands is not None,
+            "allowed_modes": list(loop.config.telemetry.commands.allowed_modes),
+        },
+        "limits": _limits(loop),
     }
     if loop.controller is not None:
         model = loop.controller.model

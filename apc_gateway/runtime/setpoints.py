@@ -97,20 +97,38 @@ class Setpoints:
                     f"keeping {self.values[i]:g}"
                 )
                 _log.warning("%s: %s", self.name, text)
-                self._event("setpoint_refused", "warning", text, {"output": name, "value": v})
+                self._event(
+                    "setpoint_refused",
+                    "warning",
+                    text,
+                    {
+                        "output": name,
+                        "value": v,
+                        "active": float(self.values[i]),
+                        "range": [lo, hi],
+                        "quality": sample.quality.name,
+                        "who": "PLC register",
+                        "reason": f"outside [{lo:g}, {hi:g}]"
+                        if sample.quality is Quality.GOOD and math.isfinite(v)
+                        else f"not a usable value ({sample.quality.name}, {v!r})",
+                    },
+                )
             self._faults.active.setdefault(key, (f"setpoint {name} refused", self._now()))
             if write_back:
                 writes[sig] = float(self.values[i])  # show the active setpoint
 
-    def command(self, index: int, value: float) -> str:
-        """A command sets output ``index`` to ``value`` (validated); return what changed."""
+    def command(self, index: int, value: float, *, who: str | None = None) -> str:
+        """A command sets output ``index`` to ``value`` (validated); return what changed.
+
+        ``who`` sent it (audit trail; default ``"command"``).
+        """
         name = self.plan.outputs[index]
         old = float(self.values[index])
-        self._change(index, value, "command")
+        self._change(index, value, "command", who=who)
         self.overrides.hold(name)
         return f"setpoint {name} {old:g} -> {value:g}"
 
-    def _change(self, index: int, value: float, source: str) -> None:
+    def _change(self, index: int, value: float, source: str, *, who: str | None = None) -> None:
         name = self.plan.outputs[index]
         old = float(self.values[index])
         self.values[index] = value
@@ -119,5 +137,5 @@ class Setpoints:
             "setpoint_change",
             "info",
             f"setpoint {name} {old:g} -> {value:g} ({source})",
-            {"output": name, "from": old, "to": value, "source": source},
+            {"output": name, "from": old, "to": value, "source": source, "who": who or source},
         )

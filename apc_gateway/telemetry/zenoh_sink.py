@@ -9,6 +9,8 @@ What a sink puts on the network (``<site>`` from :class:`ZenohSettings`, ``<loop
     apc/<site>/<loop>/events     put    a JSON event             DROP, INTERACTIVE_HIGH, express
     apc/<site>/<loop>/alive      token  while the loop is registered
     apc/<site>/<loop>/state      query  JSON of the loop's state provider
+    apc/<site>/<loop>/telemetry  query  replay: the last records (telemetry.replay)
+    apc/<site>/<loop>/events     query  replay: the last events (telemetry.replay)
     apc/<site>/<loop>/cmd/**     sub    operator commands, only for a loop registered
                                         with ``on_command`` (off by default)
 
@@ -106,6 +108,7 @@ from .records import (
     telemetry_record,
     validate_name,
 )
+from .replay import ReplayBuffer, ReplayError, replay_parameters
 
 __all__ = [
     "DEFAULT_PORT",
@@ -452,6 +455,7 @@ class _Registration:
     asyncio_loop: asyncio.AbstractEventLoop | None
     edge: _Edge
     queryable: Any = None
+    replay_queryables: list[Any] = dataclasses.field(default_factory=list)
     token: Any = None
     on_command: CommandCallback | None = None
     subscriber: Any = None
@@ -486,6 +490,9 @@ class ZenohSink:
     close_timeout : float
         Default time (s) :meth:`close` spends flushing queued records and joining the
         publisher thread.
+    replay_telemetry, replay_events : int
+        Records (events) of each loop kept for replay: a ``get`` on a registered loop's
+        telemetry or events key is answered with them (:mod:`.replay`); 0 keeps none.
 
     Raises
     ------
@@ -515,6 +522,8 @@ class ZenohSink:
         event_queue_size: int = 256,
         flush_interval: float = 0.01,
         close_timeout: float = 1.0,
+        replay_telemetry: int = 300,
+        replay_events: int = 256,
     ) -> None:
         if not isinstance(settings, ZenohSettings):
             raise TypeError(f"settings must be ZenohSettings, got {type(settings).__name__}")
@@ -543,6 +552,11 @@ class ZenohSink:
         self._published = 0
         self._transport_errors = 0
         self._invalid = 0
+        started = time.time()
+        self._replay = {
+            "telemetry": ReplayBuffer("telemetry", replay_telemetry, started),
+            "events": ReplayBuffer("events", replay_events, started),
+        }
         self._publishers: dict[tuple[str, str], zenoh.Publisher] = {}  # publisher thread only
         self._loops: dict[str, _Registration] = {}
         self._registry_lock = threading.Lock()
@@ -621,6 +635,14 @@ class ZenohSink:
                     lambda query: self._on_query(reg, query),
                     complete=True,
                 )
+                for index in range(2):  # telemetry, events
+                    reg.replay_queryables.append(
+                        session.declare_queryable(
+                            (telemetry_key if index == 0 else events_key)(self._site, loop),
+                            lambda query, i=index: self._on_replay(reg, i, query),
+                            complete=True,
+                        )
+                    )
                 if on_command is not None:
                     reg.subscriber = session.declare_subscriber(
                         command_key(self._site, loop, None),
@@ -831,6 +853,38 @@ class ZenohSink:
                     obj.undeclare()
                 except zenoh.ZError as exc:
                     logger.debug("undeclaring the %s of loop %r failed: %s", what, reg.loop, exc)
+        queryables, reg.replay_queryables = reg.replay_queryables, []
+        for obj in queryables:
+            try:
+                obj.undeclare()
+            except zenoh.ZError as exc:
+                logger.debug("undeclaring a replay queryable of %r failed: %s", reg.loop, exc)
+
+    def _on_replay(self, reg: _Registration, index: int, query: zenoh.Query) -> None:
+        """Zenoh thread: answer a replay query from the buffer (no asyncio hand-off)."""
+        stream = "telemetry" if index == 0 else "events"
+        try:
+            with query:
+                try:
+                    params = query.parameters
+                    after, limit = replay_parameters(
+                        {k: params.get(k) or "" for k in ("after", "limit")}
+                    )
+                except ReplayError as exc:
+                    query.reply_err(f"{stream} replay of loop {reg.loop!r}: {exc}")
+                    return
+                seqs = self._seq.get(reg.loop)
+                payload = self._replay[stream].reply(
+                    self._site,
+                    reg.loop,
+                    after,
+                    limit,
+                    next_seq=seqs[index] if seqs else 0,
+                )
+                key = (telemetry_key if index == 0 else events_key)(self._site, reg.loop)
+                query.reply(key, payload, encoding=_STATE_ENCODING)
+        except zenoh.ZError as exc:
+            logger.debug("could not answer a replay query of loop %r: %s", reg.loop, _clean(exc))
 
     def _on_query(self, reg: _Registration, query: zenoh.Query) -> None:
         """Zenoh thread: hand the query to the loop's asyncio loop, or answer here."""
@@ -985,6 +1039,7 @@ class ZenohSink:
             self._invalid_edge[stream].fault(f"loop {item[0]!r}: {exc}")
             return
         self._invalid_edge[stream].ok()
+        self._replay[stream].add(item[0], item[1], payload)
         try:
             self._deliver(stream, item[0], payload)
         except Exception as exc:  # zenoh.ZError, or anything a transport raises

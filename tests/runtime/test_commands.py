@@ -27,6 +27,7 @@ from apc_gateway.runtime.commands import (
     SetpointCommand,
     SetpointOverrides,
     parse_command,
+    salvage_ids,
 )
 from apc_gateway.telemetry.base import CommandCallback, StateProvider
 
@@ -80,10 +81,28 @@ def test_valid_commands(rules: CommandRules) -> None:
 
 
 def test_event_data_of_commands(rules: CommandRules) -> None:
-    cmd = _parse("setpoint", {"output": "y1", "value": 6.0, "id": "a"}, rules)
-    assert cmd.data() == {"command": "setpoint", "output": "y1", "value": 6.0, "id": "a"}
+    cmd = _parse("setpoint", {"output": "y1", "value": 6.0, "id": "a", "by": "ann"}, rules)
+    assert cmd.data() == {
+        "command": "setpoint",
+        "output": "y1",
+        "value": 6.0,
+        "id": "a",
+        "by": "ann",
+    }
     assert cmd.describe() == "setpoint y1 = 6"
-    assert ModeCommand(mode=Mode.HOLD).data() == {"command": "mode", "mode": "HOLD", "id": None}
+    assert ModeCommand(mode=Mode.HOLD).data() == {
+        "command": "mode",
+        "mode": "HOLD",
+        "id": None,
+        "by": None,
+    }
+
+
+def test_rejections_carry_the_id_and_by_when_they_can() -> None:
+    assert salvage_ids(b'{"mode": "RUN", "id": "r-1", "by": "ann"}') == ("r-1", "ann")
+    assert salvage_ids(b'{"mode": "RUN", "id": 7}') == (None, None)
+    assert salvage_ids(b"[1, 2]") == (None, None)
+    assert salvage_ids(b"not json") == (None, None)
 
 
 @pytest.mark.parametrize(

@@ -147,15 +147,23 @@ async def test_an_operator_acknowledges_a_latched_measurement_by_register_and_co
     assert not loop.status.latched and loop.status.quality["y1"] == "GOOD"
     assert plc.registers[":ack"] == 0.0  # written back: the next ack is a new change
     ack = next(e for e in sink.events if e["kind"] == "acknowledged")
-    assert ack["data"] == {"outputs": ["y1"], "source": "ack register"}
+    data = ack["data"]
+    assert data["outputs"] == ["y1"] and data["source"] == "ack register"
+    # the audit trail: who, what was latched (old) and what the value now is (new)
+    assert data["who"] == "ack register" and data["requested"] is None
+    assert "disagrees with the model" in data["latched"]["y1"]
+    assert data["values"]["y1"] == pytest.approx(4.0)
     plc.override["y1"] = 7.5
     await run(loop, plc, clock, 2)
     assert "y1" in loop.status.latched
     assert loop.commands is not None
-    loop.commands.receive("ack", b'{"output": "y1"}', "op")
+    loop.commands.receive("ack", b'{"output": "y1", "id": "k1", "by": "ann"}', "op")
     await run(loop, plc, clock, 1)
     assert not loop.status.latched
     assert sink.events[-1]["kind"] != "command_not_applied"
+    acks = [e["data"] for e in sink.events if e["kind"] == "acknowledged"]
+    assert acks[-1]["who"] == "ann via zenoh session op" and acks[-1]["id"] == "k1"
+    assert acks[-1]["requested"] == "y1" and acks[-1]["outputs"] == ["y1"]
 
 
 async def test_a_plausible_sensor_step_inside_the_rate_limit_is_caught_by_the_model():

@@ -203,12 +203,16 @@ async def test_mode_command_is_accepted_applied_and_attributed(port: int) -> Non
         assert gw.loop.status.mode is Mode.AUTO
         (accepted,) = gw.of("command_accepted")
         assert accepted["severity"] == "info"
+        zid = str(gw.client.zid())
         assert accepted["data"] == {
             "command": "mode",
             "mode": "AUTO",
             "id": "hmi-1",
-            "source": str(gw.client.zid()),
+            "by": None,
+            "source": zid,
+            "who": f"zenoh session {zid}",
         }
+        assert gw.of("mode_change")[-1]["data"]["who"] == f"zenoh session {zid}"
         assert gw.kinds().index("command_accepted") < gw.kinds().index("mode_change")
         assert gw.of("mode_change")[-1]["data"]["to"] == "AUTO"
         assert gw.of("command_applied")[-1]["data"]["source"] == str(gw.client.zid())
