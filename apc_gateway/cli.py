@@ -6,6 +6,9 @@
 ``apc-gateway schema``            JSON Schema of the loop file format
 ``apc-gateway demo``              the quadruple tank, emulated, under MIMO-APC control
 ``apc-gateway tail``              live table of the loops' Zenoh telemetry
+``apc-gateway cmd SITE/LOOP ...``  operator command (mode, setpoint, ack, reset-covariance)
+``apc-gateway status [SITE/LOOP]`` state of loops (mode, setpoints, CV/MV, model health)
+``apc-gateway events [SITE/LOOP]`` recent events the gateways still buffer
 ``apc-gateway simulate``          offline closed loop against in-process plant models
 ``apc-gateway bench controller``  time one adaptive MIMO-APC step (and a reference MPC)
 
@@ -137,6 +140,10 @@ def _build_parser() -> argparse.ArgumentParser:
     )
     tail.add_argument("--count", type=_positive_int, help="stop after this many records")
     tail.add_argument("--duration", type=_positive_float, help="stop after this many seconds")
+
+    from apc_gateway.console.cli import add_console_parsers
+
+    add_console_parsers(sub)
 
     sim = sub.add_parser(
         "simulate",
@@ -711,6 +718,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         "tail": _cmd_tail,
         "simulate": _cmd_simulate,
     }
+    if args.command in ("cmd", "status", "events"):
+        from apc_gateway.console import cli as console_cli
+
+        return {
+            "cmd": console_cli.run_cmd,
+            "status": console_cli.run_status,
+            "events": console_cli.run_events,
+        }[args.command](args)
     if args.command in commands:
         return commands[args.command](args)
     if args.command == "bench" and args.bench == "controller":

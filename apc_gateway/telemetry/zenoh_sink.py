@@ -119,6 +119,7 @@ __all__ = [
     "ZenohListener",
     "ZenohSettings",
     "ZenohSink",
+    "open_session",
 ]
 
 logger = logging.getLogger(__name__)
@@ -322,6 +323,17 @@ def _load_config_file(path: str) -> zenoh.Config:
         if isinstance(value, str) and value and not Path(value).expanduser().is_absolute():
             config.insert_json5(key, json.dumps(str(base / value)))
     return config
+
+
+def open_session(settings: ZenohSettings) -> zenoh.Session:
+    """Open a zenoh session for `settings` (for client modules such as the console).
+
+    Raises
+    ------
+    TelemetryError
+        If the config file is missing or invalid, or zenoh cannot open the session.
+    """
+    return _open_session(settings)
 
 
 def _open_session(settings: ZenohSettings) -> zenoh.Session:
