@@ -9,6 +9,8 @@
 ``apc-gateway cmd SITE/LOOP ...``  operator command (mode, setpoint, ack, reset-covariance)
 ``apc-gateway status [SITE/LOOP]`` state of loops (mode, setpoints, CV/MV, model health)
 ``apc-gateway events [SITE/LOOP]`` recent events the gateways still buffer
+``apc-gateway historian``         record every loop's telemetry and events (SQLite, PostgreSQL)
+``apc-gateway export SITE/LOOP``  a loop's history as a data file (CSV with units)
 ``apc-gateway simulate``          offline closed loop against in-process plant models
 ``apc-gateway bench controller``  time one adaptive MIMO-APC step (and a reference MPC)
 
@@ -144,6 +146,9 @@ def _build_parser() -> argparse.ArgumentParser:
     from apc_gateway.console.cli import add_console_parsers
 
     add_console_parsers(sub)
+    from apc_gateway.historian.cli import add_historian_parsers
+
+    add_historian_parsers(sub)
 
     sim = sub.add_parser(
         "simulate",
@@ -718,6 +723,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         "tail": _cmd_tail,
         "simulate": _cmd_simulate,
     }
+    if args.command in ("historian", "export"):
+        from apc_gateway.historian import cli as historian_cli
+
+        run = (
+            historian_cli.run_historian if args.command == "historian" else historian_cli.run_export
+        )
+        return run(args)
     if args.command in ("cmd", "status", "events"):
         from apc_gateway.console import cli as console_cli
 
