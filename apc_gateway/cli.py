@@ -89,7 +89,15 @@ def _build_parser() -> argparse.ArgumentParser:
     run.add_argument("--state-dir", type=Path, help="directory for persisted controller states")
     run.add_argument("--no-telemetry", action="store_true", help="publish nothing")
     run.add_argument(
+        "--metrics",
+        metavar="HOST:PORT",
+        help="serve Prometheus metrics on this loopback address, e.g. 127.0.0.1:9108 "
+        "(off by default; docs/metrics.md)",
+    )
+    run.add_argument(
         "--health-file",
+        "--file",
+        dest="health_file",
         type=Path,
         metavar="PATH",
         help="touch PATH while every loop completes on-time cycles with its PLC "
@@ -101,7 +109,13 @@ def _build_parser() -> argparse.ArgumentParser:
         help="exit 0 if the health file of a running gateway is fresh (container HEALTHCHECK)",
     )
     health.add_argument(
-        "--file", type=Path, required=True, metavar="PATH", help="the --health-file of 'run'"
+        "--health-file",
+        "--file",
+        dest="file",
+        type=Path,
+        required=True,
+        metavar="PATH",
+        help="the --health-file of 'run' (--file is the same option)",
     )
     health.add_argument(
         "--max-age",
@@ -463,6 +477,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
     from apc_gateway.app import LoopSpec, install_stop_handlers, run_service
     from apc_gateway.config import ConfigError, load_loop_configs
+    from apc_gateway.metrics import compose
     from apc_gateway.service_health import ServiceHealth
 
     try:
@@ -506,6 +521,28 @@ def _cmd_run(args: argparse.Namespace) -> int:
     for spec in specs:  # legal but risky: logged at every start, judged at this --speed
         for line in _warnings(spec.config, spec.path, args.speed, files=False):
             logging.getLogger("apc_gateway.cli").warning("%s", line.replace(": warning: ", ": ", 1))
+    metrics = server = None
+    loops_out: list = []
+    if args.metrics is not None:
+        from apc_gateway.metrics import GatewayMetrics, MetricsServer, parse_listen
+
+        try:
+            host, port = parse_listen(args.metrics)
+        except ValueError as exc:
+            print(f"apc-gateway: --metrics {exc}", file=sys.stderr)
+            return 2
+        metrics = GatewayMetrics(loops_out)
+        try:
+            server = MetricsServer(metrics, host, port)
+        except OSError as exc:
+            print(
+                f"apc-gateway: --metrics {args.metrics}: cannot listen ({exc.strerror or exc})",
+                file=sys.stderr,
+            )
+            return 2
+        logging.getLogger("apc_gateway.cli").info(
+            "Prometheus metrics on http://%s:%d/metrics", *server.address
+        )
     health = ServiceHealth.from_environment(
         {c.name: c.period_s / args.speed for c in configs}, health_file=args.health_file
     )
@@ -527,7 +564,11 @@ def _cmd_run(args: argparse.Namespace) -> int:
             speed=args.speed,
             state_dir=args.state_dir,
             telemetry=not args.no_telemetry,
-            on_cycle=health.on_cycle if health.active else None,
+            on_cycle=compose(
+                health.on_cycle if health.active else None,
+                metrics.observe if metrics is not None else None,
+            ),
+            loops_out=loops_out,
         )
 
     health.start()
@@ -539,6 +580,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
     finally:
         health.stopping()
         health.close()
+        if server is not None:
+            server.close()
     return 0
 
 
