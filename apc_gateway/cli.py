@@ -68,8 +68,18 @@ def _positive_float(text: str) -> float:
     return value
 
 
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("apc-gateway")
+    except PackageNotFoundError:  # running from a checkout without an install
+        return "unknown"
+
+
 def _build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="apc-gateway", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--version", action="version", version=f"apc-gateway {_version()}")
     parser.add_argument(
         "--log-level",
         default="INFO",
@@ -746,6 +756,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     except UsageError as exc:
         print(exc, file=sys.stderr)
         return 2
+    except SystemExit as exc:  # --help, --version
+        return exc.code if isinstance(exc.code, int) else 0
     logging.basicConfig(
         level=args.log_level,
         stream=sys.stderr,

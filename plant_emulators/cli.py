@@ -103,6 +103,15 @@ def _device_id(text: str) -> int:
     return n
 
 
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("apc-gateway")
+    except PackageNotFoundError:  # running from a checkout without an install
+        return "unknown"
+
+
 def _parser() -> _Parser:
     from .servers.signal_map import PLANTS
 
@@ -111,6 +120,7 @@ def _parser() -> _Parser:
         description="Run a plant emulator (quadruple tank or drone) as a Modbus TCP and/or "
         "OPC UA server.",
     )
+    p.add_argument("--version", action="version", version=f"{PROG} {_version()}")
     p.add_argument("plant", choices=PLANTS, help="which plant to emulate")
     p.add_argument(
         "--modbus",

@@ -97,3 +97,24 @@ def test_run_refuses_a_secret_file_readable_by_others(tmp_path, capsys, monkeypa
     key = pki / "client-key.pem"
     assert f"{key}: readable by group or others (mode 0644); run: chmod 600 {key}" in err
     assert "Traceback" not in err
+
+
+def test_version_on_both_command_lines(capsys):
+    from importlib.metadata import version
+
+    from apc_gateway.cli import main as gateway_main
+    from plant_emulators.cli import main as emulator_main
+
+    assert gateway_main(["--version"]) == 0
+    assert capsys.readouterr().out.strip() == f"apc-gateway {version('apc-gateway')}"
+    assert emulator_main(["--version"]) == 0
+    assert capsys.readouterr().out.strip() == f"plant-emulator {version('apc-gateway')}"
+
+
+def test_health_file_has_one_name_on_both_commands(tmp_path, capsys):
+    from apc_gateway.cli import main
+
+    f = tmp_path / "h"
+    assert main(["health", "--health-file", str(f)]) == 1  # missing file: unhealthy, no usage error
+    assert main(["health", "--file", str(f)]) == 1
+    capsys.readouterr()

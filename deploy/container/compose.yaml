@@ -80,5 +80,37 @@ services:
     stop_grace_period: 20s
     restart: unless-stopped
 
+  historian:
+    <<: *image
+    # Records the gateway's telemetry and events into the historian-data volume (SQLite,
+    # WAL); `apc-gateway export` reads it (docs/historian.md). The HMI service (planned)
+    # goes beside it.
+    entrypoint: ["apc-gateway"]
+    command:
+      - historian
+      - --db
+      - /var/lib/apc-historian/historian.sqlite
+      - --connect
+      - tcp/gateway:7447
+    volumes:
+      - historian-data:/var/lib/apc-historian
+    depends_on:
+      gateway:
+        condition: service_started
+    healthcheck:
+      test: python -c 'import sqlite3; sqlite3.connect("file:/var/lib/apc-historian/historian.sqlite?mode=ro", uri=True).execute("select 1 from streams")'
+      interval: 30s
+      timeout: 5s
+      retries: 3
+      start_period: 30s
+    read_only: true
+    tmpfs:
+      - /tmp
+    cap_drop: [ALL]
+    security_opt: ["no-new-privileges:true"]
+    stop_grace_period: 20s
+    restart: unless-stopped
+
 volumes:
   gateway-state: {}
+  historian-data: {}
