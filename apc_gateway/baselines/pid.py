@@ -6,8 +6,13 @@ with ``e = y_sp - y`` and sample time ``T``::
     P(k) = kp e(k)
     D(k) = c D(k-1) - kp td N / (td + N T) (y(k) - y(k-1)),   c = td / (td + N T)
     v(k) = I(k) + P(k) + D(k)
-    u(k) = clip(v(k), u_min, u_max)
+    u(k) = clip(clip(v(k), u(k-1) - rate T, u(k-1) + rate T), u_min, u_max)
     I(k+1) = I(k) + kp T / ti e(k) + (T / tt) (u(k) - v(k))      (back-calculation)
+
+The output ``u`` is the value the actuator really gets, after the rate limit (if any) and
+the range: the anti-windup is fed with it, so a rate-limited actuator does not wind the
+integrator up (with the rate limit applied outside the controller, the paper tank's PI
+overshoots 22.8 % instead of 0.2 %).
 
 The derivative acts on the measurement only (no derivative kick on a setpoint step) and
 is filtered by a first-order low pass of time constant ``td / N`` (backward Euler, stable
@@ -112,6 +117,9 @@ class DecentralizedPid:
         ``T`` in s.
     u_min, u_max : array_like, shape (s,) or scalar
         Output limits (engineering units of the inputs).
+    rate_max : array_like, shape (s,) or scalar
+        Largest output change per second (``inf`` for none); applied inside the
+        controller, before the anti-windup sees the output.
     u0 : array_like, shape (s,) or scalar
         Initial integrator / bias (the input at the operating point). Zeros by default.
     y0 : array_like, shape (s,), optional
@@ -136,6 +144,7 @@ class DecentralizedPid:
         *,
         y0: ArrayLike | None = None,
         antiwindup: AntiWindup = "back-calculation",
+        rate_max: ArrayLike = np.inf,
     ) -> None:
         gains = tuple(gains)
         if not gains or not all(isinstance(g, PidGains) for g in gains):
@@ -153,6 +162,9 @@ class DecentralizedPid:
         self.u_max = np.broadcast_to(np.asarray(u_max, dtype=float), (s,)).copy()
         if (self.u_min > self.u_max).any():
             raise ParameterError("u_min must not exceed u_max")
+        self.rate_max = np.broadcast_to(np.asarray(rate_max, dtype=float), (s,)).copy()
+        if not (self.rate_max > 0).all():
+            raise ParameterError("rate_max must be > 0 (inf for none)")
         self._kp = np.array([g.kp for g in gains])
         self._ki = np.array([g.kp * T / g.ti for g in gains])  # 0 for ti = inf
         self._c = np.array([g.td / (g.td + g.n * T) for g in gains])
@@ -214,13 +226,15 @@ class DecentralizedPid:
         e = _vec(ysp, self.s, "ysp") - yk
         d = self._derivative(yk)
         v = self._i + self._kp * e + d
-        u = np.minimum(np.maximum(v, self.u_min), self.u_max)
+        step = self.rate_max * self.sample_time
+        u = np.minimum(np.maximum(v, self._u - step), self._u + step)
+        u = np.minimum(np.maximum(u, self.u_min), self.u_max)
         if self.antiwindup == "back-calculation":
             self._i = self._i + self._ki * e + np.where(self._has_i, self._kt * (u - v), 0.0)
         elif self.antiwindup == "conditional":
             inc = self._ki * e
             # Freeze where the output saturated and the increment pushes further out.
-            push = ((v > self.u_max) & (inc > 0)) | ((v < self.u_min) & (inc < 0))
+            push = ((v > u) & (inc > 0)) | ((v < u) & (inc < 0))
             self._i = self._i + np.where(push, 0.0, inc)
         else:
             self._i = self._i + self._ki * e

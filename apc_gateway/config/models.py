@@ -102,8 +102,14 @@ class OutputSignal(_Model):
     setpoint_range: tuple[FiniteFloat, FiniteFloat] | None = None
     setpoint_default: FiniteFloat
     unit: str = ""
+    priority: PositiveFloat = 1.0
+    """Weight of this output when the inputs cannot hold every output at its setpoint
+    (saturation): the outputs of lower weight give way first (``docs/control.md``)."""
+    operating_limits: tuple[FiniteFloat, FiniteFloat] | None = None
+    """Operator low/high limits of this output (CV operating limits); setpoints are
+    clamped into them. ``None``: no limits beyond the setpoint range."""
 
-    _range = field_validator("range", "setpoint_range")(
+    _range = field_validator("range", "setpoint_range", "operating_limits")(
         lambda v: v if v is None else _check_range(v)
     )
 
@@ -112,6 +118,18 @@ class OutputSignal(_Model):
         lo, hi = self.setpoint_range or self.range
         if not lo <= self.setpoint_default <= hi:
             raise ValueError(f"setpoint_default {self.setpoint_default} is outside [{lo}, {hi}]")
+        if self.operating_limits is not None:
+            olo, ohi = self.operating_limits
+            if not (self.range[0] <= olo and ohi <= self.range[1]):
+                raise ValueError(
+                    f"operating_limits [{olo}, {ohi}] must lie inside the range "
+                    f"[{self.range[0]}, {self.range[1]}]"
+                )
+            if not olo <= self.setpoint_default <= ohi:
+                raise ValueError(
+                    f"setpoint_default {self.setpoint_default} is outside the operating "
+                    f"limits [{olo}, {ohi}]"
+                )
         return self
 
 
@@ -263,6 +281,9 @@ class DriverConfig(_Model):
     kind: Literal["first_order", "second_order"] = "first_order"
     tau_s: Annotated[float, Field(ge=0, allow_inf_nan=False)]
     zeta: PositiveFloat = 1.0
+    constraint_aware: bool = False
+    """Slow this output's desired trajectory so that the inputs stay inside their range
+    and rate limits where a feasible trajectory exists (the paper's future work)."""
 
 
 class PriorModel(_Model):
@@ -283,6 +304,14 @@ class AdaptationConfig(_Model):
     reset_skip: Annotated[int, Field(ge=0, le=100)] | None = None
     trace_max: PositiveFloat | None = None
     dead_zone: Annotated[float, Field(ge=0, allow_inf_nan=False)] = 0.0
+    dead_zone_sigma: Annotated[float, Field(ge=0, le=100, allow_inf_nan=False)] = 3.0
+    """Dead zone in standard deviations of the prediction error's noise (estimated
+    online); the zone is the larger of this and ``dead_zone``. 0 disables."""
+    reset_sigma: Annotated[float, Field(ge=0, le=100, allow_inf_nan=False)] = 6.0
+    """The reset threshold is at least this many noise standard deviations. 0 disables."""
+    excitation_sigma: Annotated[float, Field(ge=0, le=100, allow_inf_nan=False)] = 3.0
+    """Information gate: fit a sample only when its output increments exceed the noise
+    by this factor (RMS, in noise standard deviations). 0 disables."""
 
 
 class ControllerConfig(_Model):
@@ -293,6 +322,17 @@ class ControllerConfig(_Model):
     horizon: Annotated[int, Field(ge=1, le=100)]
     offset: Literal["none", "bias", "delta"] = "delta"
     rcond_min: Annotated[float, Field(gt=0, lt=1)] = 1e-6
+    noise_filter_s: Annotated[float, Field(ge=0, allow_inf_nan=False)] | None = None
+    """Time constant of the predictor's noise filter (observer polynomial), s: trades the
+    speed of disturbance rejection for quiet actuators; 0 is the paper's law. ``None``:
+    1.5 periods."""
+    noise_filter_order: Annotated[int, Field(ge=1, le=8)] = 4
+    """Order of the noise filter (repeated poles)."""
+    saturation_aware: bool = True
+    """Solve the law again with the saturated inputs fixed (else only clip)."""
+    constraint_margin: Annotated[float, Field(ge=0, le=0.25, allow_inf_nan=False)] = 0.02
+    """Share of each input's range (at each end) and rate step the constraint-aware
+    driver keeps free."""
     driver: DriverConfig | list[DriverConfig]
     prior: PriorModel
     adaptation: AdaptationConfig = AdaptationConfig()

@@ -13,15 +13,20 @@ Typical use::
 """
 
 from .arx import ArxModel, incremental_to_absolute
-from .controller import ControllerDiagnostics, MimoApc, OffsetMode
+from .constrained import approach_scale, at_limits, bounded_law, input_box
+from .controller import MimoApc, OffsetMode
+from .diagnostics import ControllerDiagnostics
 from .driver import DriverBlock, ReferenceModel
 from .errors import ControlError, DimensionError, MeasurementError, ParameterError
 from .identify import fit_arx
 from .law import LawFactor, LawStatus, factorize_law, solve_law
 from .limits import ActuatorLimits
 from .mrls import AdaptationEvent, AdaptationSettings, Mrls
+from .noise import NoiseEstimator, prediction_error_std
+from .observer import FilteredPredictor, observer_polynomial
 from .performance import iae, ise, itae, overshoot, settling_time
 from .prediction import HorizonPredictor, PredictionCoefficients, prediction_coefficients
+from .setpoints import OperatingLimits, SetpointClamp, clamp_setpoints
 
 __all__ = [
     "ActuatorLimits",
@@ -32,24 +37,35 @@ __all__ = [
     "ControllerDiagnostics",
     "DimensionError",
     "DriverBlock",
+    "FilteredPredictor",
     "HorizonPredictor",
     "LawFactor",
     "LawStatus",
     "MeasurementError",
     "MimoApc",
     "Mrls",
+    "NoiseEstimator",
     "OffsetMode",
+    "OperatingLimits",
     "ParameterError",
     "PredictionCoefficients",
     "ReferenceModel",
+    "SetpointClamp",
+    "approach_scale",
+    "at_limits",
+    "bounded_law",
+    "clamp_setpoints",
     "factorize_law",
     "fit_arx",
     "iae",
     "incremental_to_absolute",
+    "input_box",
     "ise",
     "itae",
+    "observer_polynomial",
     "overshoot",
     "prediction_coefficients",
+    "prediction_error_std",
     "settling_time",
     "solve_law",
 ]

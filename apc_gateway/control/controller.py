@@ -1,78 +1,63 @@
-"""The MIMO adaptive predictive controller (Algorithm 1 of the paper).
+"""The MIMO adaptive predictive controller (Algorithm 1 of the paper) and its field additions.
 
 One call of :meth:`MimoApc.step` at sample ``k``:
 
-1. *Adaptation mechanism* (section 3): update Theta from ``y(k)`` and the regressor of
-   past values (the inputs recorded are those actually applied).
-2. *Predictive model*: recompute ``E^(Np)``, ``G^(Np)``, ``H`` from the updated model
-   (eqs. 19-27, :class:`~apc_gateway.control.prediction.HorizonPredictor`).
-3. *Driver block*: ``y_d(k+Np)`` from the measured output towards the setpoint (29)-(33).
-4. *Control law* (28), then actuator rate and range limits; the limited value is the one
-   the model will learn from.
+1. *Adaptation mechanism* (section 3): the noise estimate is updated with ``y(k)``, then
+   Theta from ``y(k)`` and the regressor of past values (the inputs recorded are those
+   actually applied), with a dead zone relative to the noise
+   (:mod:`~apc_gateway.control.mrls`, :mod:`~apc_gateway.control.noise`).
+2. *Predictive model*: ``E^(Np)``, ``G^(Np)``, ``H`` of the updated model (eqs. 19-27),
+   the free response from raw or observer-filtered data
+   (:mod:`~apc_gateway.control.observer`).
+3. *Driver block*: ``y_d(k+Np)`` from the measured output towards the (clamped) setpoint,
+   eqs. (29)-(33), slowed where the inputs would leave their limits (the paper's future
+   work, :mod:`~apc_gateway.control.constrained`).
+4. *Control law* (28), solved again with the saturated inputs fixed when the limits bind,
+   then actuator rate and range limits; the limited value is the one the model learns from.
 
-Offset-free tracking
---------------------
-The ARX model of eq. (1) in absolute values has no constant term, so on a plant with an
-operating-point offset (an affine plant, or a constant load disturbance) the law settles
-with a steady-state error. Two documented remedies are offered by ``offset``:
-
-``"bias"``
-    A constant regressor 1 is appended to ``psi`` and MRLS estimates a constant term
-    ``c`` (initialised so that the prior model is at rest at ``(y0, u0)``). At steady
-    state the adapted model predicts ``y(k)`` exactly, so the law's fixed point is
-    ``y = y_sp``. Needs adaptation (it is the estimator that removes the offset).
-``"delta"``
-    The model is identified in increments, ``Dy(k) = sum A_i Dy(k-i) + sum B_i Du(k-i)``,
-    and predicted with the equivalent absolute model of orders ``n+1, m+1``
-    (:func:`~apc_gateway.control.arx.incremental_to_absolute`), which has an integrator
-    per output. At rest the law is at its fixed point only when ``y = y_sp``, with or
-    without adaptation; constant offsets never enter the estimator.
-``"none"``
-    The paper's model as printed.
+The offset-free remedies (``offset``), the noise filter and the limits handling are
+described in ``docs/control.md``; the defaults are the settings the tests of
+``tests/control`` and ``tests/offline`` hold.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
-from dataclasses import asdict, dataclass, replace
+from collections.abc import Sequence
+from dataclasses import replace
 from typing import Literal
 
 import numpy as np
 from numpy.typing import ArrayLike
 from scipy.linalg import blas
 
-from ._checks import as_finite_vector, positive_int
+from ._checks import as_finite_vector, broadcast_vector, positive_int
+from ._state import ControllerStateMixin, expansion_matrix
 from .arx import ArxModel
+from .constrained import (
+    approach_scale,
+    at_limits,
+    bounded_law,
+    input_box,
+    range_box,
+    steady_state_reachable,
+)
+from .diagnostics import ControllerDiagnostics
 from .driver import DriverBlock
 from .errors import DimensionError, ParameterError
-from .law import LawFactor, factorize_law
+from .law import LawFactor, LawStatus, factorize_law
 from .limits import ActuatorLimits
 from .mrls import AdaptationEvent, AdaptationSettings, Mrls
+from .noise import NoiseEstimator, prediction_error_std
+from .observer import FilteredPredictor, observer_polynomial
 from .prediction import HorizonPredictor
+from .setpoints import OperatingLimits, SetpointClamp
 
 __all__ = ["ControllerDiagnostics", "MimoApc", "OffsetMode"]
 
 _ddot, _dgemv = blas.ddot, blas.dgemv
 
-
-def _expansion_matrix(r: int, s: int, n: int, m: int) -> np.ndarray:
-    """Matrix ``T`` with ``[A'_1..A'_{n+1} | B'_1..B'_{m+1}] = Theta_delta^T T + [I 0..]``.
-
-    ``A'_1 = I + A_1``, ``A'_i = A_i - A_{i-1}``, ``A'_{n+1} = -A_n`` (likewise for B);
-    shape ``(r n + s m, r (n+1) + s (m+1))``. Its transpose-free product with the absolute
-    regressor, ``T @ x``, is the increments regressor ``[Dy(k-1)..Dy(k-n) | Du..]``.
-    """
-    T = np.zeros((r * n + s * m, r * (n + 1) + s * (m + 1)))
-    eye_r, eye_s = np.eye(r), np.eye(s)
-    for i in range(n):
-        T[i * r : (i + 1) * r, i * r : (i + 1) * r] = eye_r
-        T[i * r : (i + 1) * r, (i + 1) * r : (i + 2) * r] = -eye_r
-    rA, cA = r * n, r * (n + 1)
-    for i in range(m):
-        T[rA + i * s : rA + (i + 1) * s, cA + i * s : cA + (i + 1) * s] = eye_s
-        T[rA + i * s : rA + (i + 1) * s, cA + (i + 1) * s : cA + (i + 2) * s] = -eye_s
-    return T
+OffsetMode = Literal["none", "bias", "delta"]
 
 
 def _vector(value: ArrayLike, size: int, name: str) -> np.ndarray:
@@ -84,66 +69,14 @@ def _vector(value: ArrayLike, size: int, name: str) -> np.ndarray:
     return as_finite_vector(value, size, name)
 
 
-OffsetMode = Literal["none", "bias", "delta"]
-
-
-@dataclass(frozen=True)
-class ControllerDiagnostics:
-    """A snapshot of what the controller did at its last sample.
-
-    Attributes
-    ----------
-    sample : int
-        Samples processed (``step`` and ``track``).
-    prediction_error : tuple of float
-        A-priori one-step prediction error ``e_k`` per output (output units).
-    trace_p : float
-        ``trace(P)`` of the estimator.
-    resets : int
-        Covariance resets so far.
-    trace_bound_count : int
-        Times the trace bound engaged.
-    adapted : bool
-        Whether the estimator updated Theta at the last sample.
-    h_rcond : float
-        Reciprocal condition number of ``H`` at the last ``step`` (1 is best).
-    law_status : str
-        ``"ok"``, ``"ill_conditioned"`` or ``"singular"`` (see
-        :class:`~apc_gateway.control.law.LawStatus`).
-    limited : tuple of bool
-        Inputs changed by the actuator limits at the last ``step``.
-    desired : tuple of float
-        ``y_d(k+Np)`` of the last ``step``.
-    u_law : tuple of float
-        The law's output before limiting.
-    """
-
-    sample: int
-    prediction_error: tuple[float, ...]
-    trace_p: float
-    resets: int
-    trace_bound_count: int
-    adapted: bool
-    h_rcond: float
-    law_status: str
-    limited: tuple[bool, ...]
-    desired: tuple[float, ...]
-    u_law: tuple[float, ...]
-
-    def as_dict(self) -> dict[str, object]:
-        """Return a JSON-friendly dict."""
-        return asdict(self)
-
-
-class MimoApc:
+class MimoApc(ControllerStateMixin):
     """MIMO adaptive predictive controller.
 
     Parameters
     ----------
     model : ArxModel
-        Prior model (absolute ARX, or the increments model when ``offset="delta"``); its
-        constant term, if any, is used only with ``offset="bias"`` (without one, the
-        bias starts where the prior model is at rest at ``(y0, u0)``).
+        Prior model: the increments model for ``offset="delta"`` (the default), else the
+        absolute ARX model; its constant term, if any, is used only with ``offset="bias"``.
     horizon : int
         Prediction horizon ``Np >= 1``.
     sample_time : float
@@ -153,16 +86,38 @@ class MimoApc:
     limits : ActuatorLimits, optional
         Input range and rate limits; unlimited by default.
     adaptation : AdaptationSettings, optional
-        ``None`` keeps the model fixed (the paper's drone case; prediction errors are
-        still computed).
-    offset : {"none", "bias", "delta"}
-        Offset-free remedy, see the module documentation.
-    y0 : array_like, shape (r,), optional
-        Output at the operating point; fills the output history. Zeros by default.
-    u0 : array_like, shape (s,), optional
-        Input at the operating point; fills the input history. Zeros by default.
+        ``None`` keeps the model fixed (the paper's drone case).
+    offset : {"delta", "bias", "none"}
+        Offset-free remedy: ``"delta"`` (increments model, integral action with or
+        without adaptation; default), ``"bias"`` (an estimated constant term), ``"none"``
+        (the paper's model as printed, which settles off the setpoint on an affine plant).
+    y0, u0 : array_like, optional
+        Operating point, shapes ``(r,)`` and ``(s,)``; fill the histories (zeros).
     rcond_min : float
         Reciprocal condition number of ``H`` below which the law is damped.
+    noise_filter_s : float, optional
+        Time constant (s) of the observer polynomial ``T = (1 - a q^-1)^order``,
+        ``a = exp(-T / noise_filter_s)``: the knob trading the speed of the reaction to
+        disturbances and model error for actuator quietness; 0 is the paper's law. It
+        does not change the nominal setpoint response (:mod:`.observer`). Default: two
+        sample periods (``docs/control.md``: on the paper's tank the pumps' noise
+        gain falls from 56 to 4 V/V for 1.8 % more step ISE).
+    noise_filter_order : int
+        ``order`` of the observer polynomial; 3 by default (a sharper roll-off above
+        the corner than 1 or 2 for the same slowing of the disturbance response).
+    priority : array_like, shape (r,), optional
+        Positive weight of each output's residual when the inputs cannot meet every
+        output (saturation); ones by default.
+    operating_limits : OperatingLimits, optional
+        Operator low/high limits of the outputs; setpoints are clamped into them.
+    constraint_aware : bool or sequence of bool
+        Per output (or all): slow that output's desired trajectory so that the input
+        stays inside the limits shrunk by ``constraint_margin``.
+    constraint_margin : float
+        Fraction of each input's range (each end) and rate step the constraint-aware
+        driver keeps free, in ``[0, 0.25]``.
+    saturation_aware : bool
+        Re-solve the law with the saturated inputs fixed (else only clip).
     """
 
     def __init__(
@@ -174,10 +129,18 @@ class MimoApc:
         driver: DriverBlock,
         limits: ActuatorLimits | None = None,
         adaptation: AdaptationSettings | None = None,
-        offset: OffsetMode = "none",
+        offset: OffsetMode = "delta",
         y0: ArrayLike | None = None,
         u0: ArrayLike | None = None,
         rcond_min: float = 1e-6,
+        noise_filter_s: float | None = None,
+        noise_filter_order: int = 4,
+        priority: ArrayLike | None = None,
+        operating_limits: OperatingLimits | None = None,
+        constraint_aware: bool | Sequence[bool] = False,
+        constraint_margin: float = 0.02,
+        saturation_aware: bool = True,
+        move_suppression: float = 0.0,
     ) -> None:
         if offset not in ("none", "bias", "delta"):
             raise ParameterError(f"offset must be 'none', 'bias' or 'delta', got {offset!r}")
@@ -191,6 +154,8 @@ class MimoApc:
             )
         if not (0.0 < rcond_min < 1.0):
             raise ParameterError(f"rcond_min must be in (0, 1), got {rcond_min!r}")
+        if not (0.0 <= constraint_margin <= 0.25):
+            raise ParameterError(f"constraint_margin must be in [0, 0.25], got {constraint_margin}")
         self.r, self.s, self.n, self.m = model.r, model.s, model.n, model.m
         r, s, n, m = self.r, self.s, self.n, self.m
         self.sample_time = float(sample_time)
@@ -200,6 +165,16 @@ class MimoApc:
         if np.shape(self.limits.u_min) != (s,):
             raise DimensionError(f"limits are for {np.shape(self.limits.u_min)} inputs, need {s}")
         self.rcond_min = float(rcond_min)
+        self.priority = broadcast_vector(1.0 if priority is None else priority, r, "priority")
+        if not (np.isfinite(self.priority).all() and (self.priority > 0).all()):
+            raise ParameterError(f"priority weights must be > 0, got {self.priority.tolist()}")
+        self.operating_limits = operating_limits or OperatingLimits.unlimited(r)
+        if np.shape(self.operating_limits.low) != (r,):
+            raise DimensionError(f"operating limits are not for {r} outputs")
+        self.constraint_aware = np.broadcast_to(np.asarray(constraint_aware, dtype=bool), (r,))
+        self.constraint_margin = float(constraint_margin)
+        self.saturation_aware = bool(saturation_aware)
+        self.move_suppression = float(move_suppression)
         y_init = np.zeros(r) if y0 is None else as_finite_vector(y0, r, "y0")
         u_init = np.zeros(s) if u0 is None else as_finite_vector(u0, s, "u0")
 
@@ -214,6 +189,15 @@ class MimoApc:
         )
         self._predictor = HorizonPredictor(r, s, self._na, self._ma, self.horizon, bias=bias)
         self._M = self._predictor.M  # Theta^T of the absolute model, (r, d)
+        self.noise_filter_s = (
+            1.5 * self.sample_time if noise_filter_s is None else float(noise_filter_s)
+        )
+        self.noise_filter_order = positive_int(noise_filter_order, "noise_filter_order")
+        t = observer_polynomial(self.noise_filter_s, self.sample_time, self.noise_filter_order)
+        self._observer: FilteredPredictor | None = None
+        if t.size:
+            self._observer = FilteredPredictor(r, s, self._na, self._ma, self.horizon, t, bias=bias)
+            self._observer.reset(y_init, u_init)
 
         theta0 = model.to_theta()[: r * n + s * m]
         if bias:
@@ -227,37 +211,36 @@ class MimoApc:
             theta0 = np.vstack([theta0, c0])
         if adaptation is not None and adaptation.reset_skip is None:
             # After an error-triggered reset the outlier y(s) stays in the regressor for n
-            # samples; in delta form a one-sample spike is in Dy(s) and Dy(s+1), so in
-            # the regressor up to s + n + 1.
+            # samples; in delta form a one-sample spike is in Dy(s) and Dy(s+1).
             adaptation = replace(adaptation, reset_skip=n + (offset == "delta"))
         self._settings = adaptation
-        # In absolute modes the estimator updates the predictor's model rows in place.
         storage = None if offset == "delta" else self._M.T
         self._mrls = Mrls(theta0, adaptation or AdaptationSettings(frozen=True), storage=storage)
         self._adaptive = adaptation is not None
-        # Delta mode: the increments regressor [Dy(k-1..k-n) | Du(k-1..k-m)] is a fixed
-        # linear map of the absolute one, and the absolute model a fixed map of Theta.
         if offset == "delta":
             self._eye_r = np.eye(r)
-            self._expand = _expansion_matrix(r, s, n, m)
+            self._expand = expansion_matrix(r, s, n, m)
+        self.noise = NoiseEstimator(r)
+        self._dead_zone = np.zeros(r)
 
         self._driver_y = np.tile(y_init, (driver.p, 1))
         self._driver_sp = np.tile(y_init, (driver.q, 1))
         self._u = u_init.copy()
         self._sample = 0
         self._law: LawFactor | None = None
+        self._F = np.zeros((s, r))
         self._sp = y_init.copy()
+        self._clamp = SetpointClamp(y_init.copy(), np.zeros(r, dtype=bool), y_init.copy())
         self._bumpless_total = 0
         self._bumpless_left = 0
         self._bumpless_offset: np.ndarray | None = None
-        # First-order driver folded into the free response (see step).
         self._first_order = driver.p == 1 and driver.q == 1
-        self._mu = driver.mu
-        self._Kd = np.zeros_like(self._predictor.K)
-        self._Kd_diag = np.zeros_like(self._predictor.K)
-        self._Kd_diag[:, :r] = np.diag(driver.phi0)
-        self._KdT = self._Kd.T
         self._u_law = u_init.copy()
+        self._yd = y_init.copy()
+        self._alpha = 1.0
+        self._saturated = np.zeros(s, dtype=bool)
+        self._gain: np.ndarray | None = None
+        self._gain_valid = False
         self._refresh_model()
 
     # ------------------------------------------------------------ properties
@@ -288,6 +271,15 @@ class MimoApc:
         return self._mrls
 
     @property
+    def noise_std(self) -> np.ndarray:
+        """Online estimate of each output's measurement noise, shape ``(r,)``, output units.
+
+        The standard deviation of white sensor noise (:class:`~.noise.NoiseEstimator`);
+        0 until 16 samples were seen. The estimator's dead zone is expressed in it.
+        """
+        return self.noise.std.copy()
+
+    @property
     def model(self) -> ArxModel:
         """The current estimate as an :class:`ArxModel` (increments model in delta mode)."""
         return ArxModel.from_theta(self._mrls.theta, self.r, self.s, self.n, self.m)
@@ -303,7 +295,8 @@ class MimoApc:
     def diagnostics(self) -> ControllerDiagnostics:
         """Snapshot of the last sample (allocated on access, not in the hot path)."""
         est = self._mrls
-        law = self._law or factorize_law(self._predictor.H, self.rcond_min)
+        law = self._law or self._factorize()
+        bump = bool(self._bumpless_total)
         return ControllerDiagnostics(
             sample=self._sample,
             prediction_error=tuple(float(v) for v in est.last_error),
@@ -313,21 +306,36 @@ class MimoApc:
             adapted=est.updated,
             h_rcond=float(law.rcond),
             law_status=law.status.name.lower(),
-            limited=tuple(bool(a != b) for a, b in zip(self._u, self._u_law, strict=True))
-            if not self._bumpless_total
-            else tuple(False for _ in range(self.s)),
-            desired=tuple(float(v) for v in self.desired()),
+            limited=tuple(
+                False if bump else bool(a != b) for a, b in zip(self._u, self._u_law, strict=True)
+            ),
+            desired=tuple(float(v) for v in self._yd),
             u_law=tuple(float(v) for v in self._u_law),
+            saturated=tuple(bool(v) for v in self._saturated),
+            approach_scale=float(self._alpha),
+            setpoint_clamped=tuple(bool(v) for v in self._clamp.clamped),
+            noise_std=tuple(float(v) for v in self.noise.std),
+            dead_zone=tuple(float(v) for v in self._dead_zone),
         )
 
     def desired(self) -> np.ndarray:
         """``y_d(k+Np)`` of the last sample, shape ``(r,)`` (the setpoint in manual)."""
-        return self.driver.desired(self._driver_y, self._sp_history())
+        return self._yd.copy()
 
-    def _sp_history(self) -> np.ndarray:
-        if self._first_order:
-            return self._sp.reshape(1, -1)
-        return self._driver_sp
+    def clamp_setpoints(self, ysp: ArrayLike) -> SetpointClamp:
+        """Clamp ``ysp`` (shape ``(r,)``) into the operating limits; nothing else changes."""
+        return self.operating_limits.clamp(ysp)
+
+    def set_operating_limits(self, low: ArrayLike, high: ArrayLike) -> None:
+        """Change the operating limits (an operator command); applies from the next step."""
+        self.operating_limits = OperatingLimits(low, high, self.r)
+
+    def predict_output(self) -> np.ndarray:
+        """A-priori one-step prediction of ``y(k)`` from the current histories, ``(r,)``.
+
+        Call it before :meth:`step` / :meth:`track` of sample ``k``; no state changes.
+        """
+        return self._M @ self._x
 
     def drain_events(self) -> list[AdaptationEvent]:
         """Return the adaptation events since the last call (oldest first)."""
@@ -346,7 +354,8 @@ class MimoApc:
         y : array_like, shape (r,)
             Measured outputs ``y(k)``.
         ysp : array_like, shape (r,)
-            Setpoints ``y_sp(k)``.
+            Setpoints ``y_sp(k)``; clamped into the operating limits (see
+            :meth:`clamp_setpoints` and ``diagnostics.setpoint_clamped``).
         adapt : bool
             ``False`` skips the estimator update at this sample (e.g. while the histories
             refill after a gap in the data); the prediction error is still computed.
@@ -364,33 +373,74 @@ class MimoApc:
             If a shape is wrong; nothing is changed.
         """
         yk = _vector(y, self.r, "y")
-        spk = _vector(ysp, self.r, "ysp")
+        clamp = self.operating_limits.clamp(_vector(ysp, self.r, "ysp"))
+        spk = clamp.values
         self._observe(yk, adapt)
-        pred = self._predictor
-        if self._first_order:
-            # rhs = phi y(k) + mu ysp - K x = mu ysp - (K - [diag(phi) 0]) x, one BLAS call
-            rhs = _dgemv(-1.0, self._KdT, self._x, beta=1.0, y=self._mu * spk, trans=1)
-        else:
+        self._clamp = clamp
+        if not self._first_order:
             dsp = self._driver_sp
             if dsp.shape[0] > 1:
                 dsp[1:] = dsp[:-1]
             dsp[0] = spk
-            rhs = self.driver.desired(self._driver_y, dsp) - pred.K @ self._x
+        free = self._free_response()
+        sp_hist = spk.reshape(1, -1) if self._first_order else self._driver_sp
+        yd = self.driver.desired(self._driver_y, sp_hist)
         u_prev = self._u
-        factor = self._law
-        if factor is None:  # the model changed: factorise H again
-            factor = self._law = factorize_law(pred.H, self.rcond_min)
-        u_law = factor.solve(pred.H, rhs, u_prev)
+        if self._law is None:  # the model changed: factorise H again
+            self._law = self._factorize()
+        H = self._predictor.H
+        y_hold = free + H @ u_prev
+        T = self.sample_time
+        self._alpha = 1.0
+        if self.constraint_aware.any() and self._law.status is not LawStatus.SINGULAR:
+            yd = self._constraint_aware(yd, y_hold, yk, spk, u_prev)
+        u_law = u_prev + self._F @ (yd - y_hold)
         if not math.isfinite(_ddot(u_law, u_law)):  # cannot happen for finite data; guard
             u_law = u_prev.copy()
         self._u_law = u_law
+        self._yd = yd
         if self._bumpless_total:
-            u_law = self._bumpless(u_law, u_prev)
-        u = self.limits.apply(u_law, u_prev, self.sample_time)
+            u_cmd = self._bumpless(u_law, u_prev)
+        else:
+            u_cmd = u_law
+            if self.saturation_aware and self._law.status is not LawStatus.SINGULAR:
+                # range limits only: a rate limit binds for a sample or two on every
+                # transient, and re-solving for it would let the low-priority outputs
+                # give way each time (docs/control.md); it is clipped below
+                lo, hi = range_box(self.limits)
+                if (u_law < lo).any() or (u_law > hi).any():
+                    delta = self._law_delta()
+                    u_cmd = bounded_law(
+                        H, yd - free, u_prev, lo, hi, self.priority, delta, start=u_law
+                    ).u
+        u = self.limits.apply(u_cmd, u_prev, T)
+        self._saturated = at_limits(u, u_prev, self.limits, T)
         self._sp = spk
         self._x[self._dA : self._dA + self.s] = u
+        if self._observer is not None:
+            self._observer.push_input(u)
         self._u = u
         return u.copy()
+
+    def _constraint_aware(
+        self,
+        yd: np.ndarray,
+        y_hold: np.ndarray,
+        yk: np.ndarray,
+        spk: np.ndarray,
+        u_prev: np.ndarray,
+    ) -> np.ndarray:
+        """Slow the approach of the constraint-aware outputs to keep the input inside."""
+        lo_r, hi_r = range_box(self.limits, self.constraint_margin)
+        if not steady_state_reachable(self._static_gain(), yk, spk, u_prev, lo_r, hi_r):
+            return yd  # no feasible trajectory: the law and the priorities decide
+        lo, hi = input_box(self.limits, u_prev, self.sample_time, self.constraint_margin)
+        u_stop = u_prev + self._F @ (yk - y_hold)
+        beta = approach_scale(self._F, u_stop, yd - yk, self.constraint_aware, lo, hi)
+        if beta is None or (beta >= 1.0).all():
+            return yd
+        self._alpha = float(beta.min())
+        return yk + beta * (yd - yk)
 
     def begin_bumpless_transfer(self, samples: int) -> None:
         """Make the switch to automatic bumpless.
@@ -440,23 +490,35 @@ class MimoApc:
         dsp[0] = yk  # the setpoint history tracks the output while not in AUTO
         self._u_law = uk
         self._sp = yk
+        self._yd = yk.copy()
+        self._alpha = 1.0
+        self._saturated = np.zeros(self.s, dtype=bool)
         self._x[self._dA : self._dA + self.s] = uk
+        if self._observer is not None:
+            self._observer.push_input(uk)
         self._u = uk
 
     # ------------------------------------------------------------- internals
     def _observe(self, yk: np.ndarray, adapt: bool) -> None:
-        """Adapt on ``y(k)``, then shift the histories to sample ``k``.
+        """Estimate the noise and adapt on ``y(k)``, then shift the histories to sample ``k``.
 
         Afterwards ``x = [y(k) .. y(k-na+1) | 0, u(k-1) .. u(k-ma+1) | 1]``: the ``u(k)``
         slot is zero until the input is known, so ``K^(Np) x`` is the free response.
         """
         x, r, dA = self._x, self.r, self._dA
         est = self._mrls
+        self.noise.update(yk)
+        dz, thr = self._noise_zones()
+        st = self._settings
+        if st is not None and (st.dead_zone_sigma > 0 or st.excitation_sigma > 0):
+            adapt = adapt and self.noise.ready  # the gates need the noise level
+            if adapt and st.excitation_sigma > 0:
+                adapt = self._excited(yk, st.excitation_sigma)
         if self.offset == "delta":
             # psi_delta = T_expand x by construction of the expansion matrix
-            est.update(self._expand @ x, yk - x[:r], adapt=adapt)
+            est.update(self._expand @ x, yk - x[:r], adapt=adapt, dead_zone=dz, reset_threshold=thr)
         else:
-            est.update(x, yk, adapt=adapt)
+            est.update(x, yk, adapt=adapt, dead_zone=dz, reset_threshold=thr)
         if est.updated:
             self._refresh_model()
         self._sample += 1
@@ -467,97 +529,87 @@ class MimoApc:
         if dB > s:
             x[dA + s : dA + dB] = x[dA : dA + dB - s]
         x[dA : dA + s] = 0.0
+        if self._observer is not None:
+            self._observer.push_output(yk)
         dy = self._driver_y
         if dy.shape[0] > 1:
             dy[1:] = dy[:-1]
         dy[0] = yk
 
+    def _noise_zones(self) -> tuple[np.ndarray | None, np.ndarray | None]:
+        """Dead zone and reset threshold of this sample from the noise estimate."""
+        st = self._settings
+        if st is None or (st.dead_zone_sigma <= 0 and st.reset_sigma <= 0):
+            return None, None
+        A = self._M[:, : self._dA].reshape(self.r, self._na, self.r).transpose(1, 0, 2)
+        sigma_e = prediction_error_std(A, self.noise.std)
+        base = broadcast_vector(st.dead_zone, self.r, "dead_zone")
+        dz = np.maximum(base, st.dead_zone_sigma * sigma_e)
+        self._dead_zone = dz
+        thr = None
+        if st.reset_threshold is not None and st.reset_sigma > 0:
+            base_thr = broadcast_vector(st.reset_threshold, self.r, "reset_threshold")
+            thr = np.maximum(base_thr, st.reset_sigma * sigma_e)
+        return dz, thr
+
+    def _excited(self, yk: np.ndarray, sigmas: float) -> bool:
+        """Information gate: the output increments of this sample exceed the noise."""
+        sd = self.noise.std
+        if not (sd > 0).all():
+            return True  # no noise seen on some output: every change is information
+        change = (yk - self._x[self._dA - self.r : self._dA]) / sd  # y(k) - y(k-na)
+        return bool(np.mean(change * change) >= 2.0 * sigmas * sigmas)
+
+    def _free_response(self) -> np.ndarray:
+        if self._observer is not None:
+            return self._observer.free_response()
+        return _dgemv(1.0, self._predictor.K, self._x)
+
+    def _factorize(self) -> LawFactor:
+        """Factorise the priority-weighted ``H``; set the law's gain ``F``."""
+        p = self.priority
+        factor = factorize_law(p[:, None] * self._predictor.H, self.rcond_min)
+        singular = factor.status is LawStatus.SINGULAR
+        self._F = np.zeros_like(self._F) if singular else factor.W * p[None, :]
+        if self.move_suppression > 0.0 and not singular:
+            Hw = p[:, None] * self._predictor.H
+            lam = self.move_suppression * float(np.linalg.norm(Hw, 2))
+            self._F = np.linalg.solve(Hw.T @ Hw + lam * lam * np.eye(self.s), Hw.T) * p[None, :]
+        return factor
+
+    def _law_delta(self) -> float:
+        """Move weight of the bounded re-solve: tiny, the damping when ill-conditioned."""
+        smax = float(np.linalg.norm(self.priority[:, None] * self._predictor.H, 2))
+        return max(smax, 1e-300) * max(self.rcond_min, self.move_suppression)
+
+    def _static_gain(self) -> np.ndarray | None:
+        """Static gain of the (increments or absolute) model; ``None`` for an integrator."""
+        if not self._gain_valid:
+            mdl = self.model
+            try:
+                with np.errstate(all="ignore"):
+                    g = mdl.dc_gain()
+                cond = np.linalg.cond(np.eye(self.r) - mdl.A.sum(axis=0))
+                ok = bool(np.isfinite(g).all() and cond < 1e8)
+            except np.linalg.LinAlgError:
+                ok = False
+            self._gain = g if ok else None
+            self._gain_valid = True
+        return self._gain
+
     def _refresh_model(self) -> None:
         """Rebuild the absolute prediction model and its coefficients from Theta."""
         self._law = None
+        self._gain_valid = False
         if self.offset == "delta":  # M = Theta^T T_expand + [I 0 ...]: made absolute
             np.matmul(self._mrls.theta.T, self._expand, out=self._M)
             self._M[:, : self.r] += self._eye_r
         self._predictor.update()  # in absolute modes Theta^T is the predictor's model rows
-        if self._first_order:
-            np.subtract(self._predictor.K, self._Kd_diag, out=self._Kd)
+        if self._observer is not None:
+            self._observer.update(self._M)
 
-    # ----------------------------------------------------------- persistence
-    def state(self) -> Mapping[str, object]:
-        """Return everything needed to warm-start an identical controller."""
-        return {
-            "structure": self.structure(),
-            "estimator": self._mrls.state(),
-            "x": self._x.copy(),
-            "driver_y": self._driver_y.copy(),
-            "driver_sp": self._driver_sp.copy(),
-            "u": self._u.copy(),
-            "sample": self._sample,
-            "bumpless": {
-                "total": self._bumpless_total,
-                "left": self._bumpless_left,
-                "offset": None if self._bumpless_offset is None else self._bumpless_offset.copy(),
-            },
-        }
-
-    def structure(self) -> dict[str, object]:
-        """The model structure a stored state must match to be restored."""
-        return {
-            "r": self.r,
-            "s": self.s,
-            "n": self.n,
-            "m": self.m,
-            "horizon": self.horizon,
-            "offset": self.offset,
-            "driver_p": self.driver.p,
-            "driver_q": self.driver.q,
-        }
-
-    def reset_history(self, y0: ArrayLike, u0: ArrayLike) -> None:
-        """Refill every history with a constant operating point (after a restart or gap).
-
-        Parameters
-        ----------
-        y0 : array_like, shape (r,)
-        u0 : array_like, shape (s,)
-        """
-        yk = as_finite_vector(y0, self.r, "y0")
-        uk = as_finite_vector(u0, self.s, "u0")
-        self._x[: self._dA] = np.tile(yk, self._na)
-        self._x[self._dA : self._dA + self._dB] = np.tile(uk, self._ma)
-        self._driver_y[:] = yk
-        self._driver_sp[:] = yk
-        self._sp = yk
-        self._u = uk
-        self._u_law = uk
-        self._bumpless_total = 0
-
-    def restore(self, state: Mapping[str, object]) -> None:
-        """Restore a state from :meth:`state`.
-
-        Raises
-        ------
-        DimensionError
-            If the stored structure differs from this controller's.
-        """
-        if dict(state["structure"]) != self.structure():  # type: ignore[call-overload]
-            raise DimensionError(
-                f"stored controller structure {state['structure']} differs from {self.structure()}"
-            )
-        arrays = {
-            key: np.array(state[key], dtype=float) for key in ("x", "driver_y", "driver_sp", "u")
-        }
-        for key, arr in arrays.items():
-            current = getattr(self, "_" + key)
-            if arr.shape != current.shape or not np.isfinite(arr).all():
-                raise DimensionError(f"stored {key} has shape {arr.shape}, need {current.shape}")
-        self._mrls.restore(state["estimator"])  # type: ignore[arg-type]
-        for key, arr in arrays.items():
-            setattr(self, "_" + key, arr)
-        self._sample = int(state["sample"])  # type: ignore[call-overload]
-        bump = state.get("bumpless") or {}
-        self._bumpless_total = int(bump.get("total", 0))  # type: ignore[union-attr]
-        self._bumpless_left = int(bump.get("left", 0))  # type: ignore[union-attr]
-        offset = bump.get("offset")  # type: ignore[union-attr]
-        self._bumpless_offset = None if offset is None else np.array(offset, dtype=float)
-        self._refresh_model()
+    def _reset_filters(self, y0: np.ndarray, u0: np.ndarray) -> None:
+        """Put the observer's filtered histories at rest at ``(y0, u0)``."""
+        if self._observer is not None:
+            self._observer.reset(y0, u0)
+        self.noise.restart_differences()

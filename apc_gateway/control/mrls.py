@@ -21,7 +21,15 @@ Supervision, evaluated every sample in this order:
    next one.
 2. **Freeze** and **dead zone**: no supervision and no update while adaptation is frozen
    (or the caller passes ``adapt=False``); no update when every ``|e_i| <= dead_zone_i``
-   (noise must not drive the estimate).
+   (noise must not drive the estimate), and only the excess ``|e_i| - dead_zone_i`` is
+   fitted otherwise: the dead-zone function of robust adaptive control (Egardt 1979,
+   *Stability of Adaptive Controllers*, Springer LNCIS 20; Peterson and Narendra 1982,
+   *Bounded error adaptive control*, IEEE TAC 27(6), 1161-1168). The controller sets the
+   zone relative to the noise it estimates online (``dead_zone_sigma``): updates are
+   gated on the information a sample carries beyond what noise explains, Astrom and
+   Wittenmark's "conditional updating" (*Adaptive Control*, 2nd ed., 1995, sec. 11.4;
+   Hagglund and Astrom 2000, *Supervision of adaptive control algorithms*, Automatica
+   36(8), 1171-1180).
 3. **Trace bound**: with ``gamma < 1`` and poor excitation ``P`` grows as ``gamma^-k``
    (covariance wind-up); ``P`` is scaled down whenever ``trace(P) > trace_max``.
 4. **Numerical guard**: ``psi^T P psi < 0`` (``P`` lost definiteness through rounding,
@@ -73,7 +81,27 @@ class AdaptationSettings:
     trace_max : float or None
         Bound on ``trace(P)``; ``None`` selects ``10 * d * p0``.
     dead_zone : float
-        No update while every ``|e_i|`` is at most this (output units); 0 disables.
+        No update while every ``|e_i|`` is at most this (output units); 0 disables. Only
+        the part of an error beyond the zone is fitted (the dead-zone function).
+    dead_zone_sigma : float
+        Dead zone relative to the noise, in standard deviations of the noise the
+        prediction error carries (:func:`~apc_gateway.control.noise.prediction_error_std`
+        of the online noise estimate); the zone of output ``i`` is
+        ``max(dead_zone_i, dead_zone_sigma * sigma_e_i)``. Applied by
+        :class:`~apc_gateway.control.MimoApc`, which estimates the noise (a bare
+        :class:`Mrls` takes the zone as an argument of :meth:`Mrls.update`); 0 disables.
+        3 lets about 0.3 % of pure-noise samples through per output, each with only its
+        excess fitted.
+    reset_sigma : float
+        The reset threshold is at least this many standard deviations of the prediction
+        error's noise (so noise alone does not reset the covariance); 0 disables.
+    excitation_sigma : float
+        Information gate (applied by :class:`~apc_gateway.control.MimoApc`): a sample is
+        fitted only when the output increments in its regressor and target,
+        ``Dy(k) .. Dy(k-n)``, carry more than noise: their mean square over the outputs,
+        each in units of its noise variance ``2 sigma_j^2``, must be at least
+        ``excitation_sigma^2`` (1 on average for noise alone). Quiet operation at a
+        constant setpoint then fits nothing, however long it lasts; 0 disables.
     frozen : bool
         Start with adaptation frozen (prediction errors are still computed).
     reset_skip : int or None
@@ -96,6 +124,9 @@ class AdaptationSettings:
     dead_zone: float | tuple[float, ...] = 0.0
     frozen: bool = False
     reset_skip: int | None = None
+    dead_zone_sigma: float = 3.0
+    reset_sigma: float = 6.0
+    excitation_sigma: float = 3.0
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.forgetting) and 0.0 < self.forgetting <= 1.0):
@@ -107,6 +138,10 @@ class AdaptationSettings:
         positive_int(self.reset_holdoff, "reset_holdoff", minimum=0)
         if self.reset_skip is not None:
             positive_int(self.reset_skip, "reset_skip", minimum=0)
+        for name in ("dead_zone_sigma", "reset_sigma", "excitation_sigma"):
+            v = getattr(self, name)
+            if not (isinstance(v, int | float) and math.isfinite(v) and v >= 0.0):
+                raise ParameterError(f"{name} must be >= 0, got {v!r}")
 
 
 @dataclass(frozen=True)
@@ -237,7 +272,15 @@ class Mrls:
         return out
 
     # ----------------------------------------------------------------- update
-    def update(self, psi: np.ndarray, y: np.ndarray, *, adapt: bool = True) -> np.ndarray:
+    def update(
+        self,
+        psi: np.ndarray,
+        y: np.ndarray,
+        *,
+        adapt: bool = True,
+        dead_zone: np.ndarray | None = None,
+        reset_threshold: np.ndarray | None = None,
+    ) -> np.ndarray:
         """Run one supervised MRLS step.
 
         Parameters
@@ -249,6 +292,12 @@ class Mrls:
         adapt : bool
             ``False`` only computes the prediction error: no supervision, no update (as
             when frozen).
+        dead_zone : ndarray, shape (r,), optional
+            Dead zone of this sample (output units), e.g. relative to the estimated
+            noise; the settings' ``dead_zone`` by default.
+        reset_threshold : ndarray, shape (r,), optional
+            Reset threshold of this sample (only used when the settings have one); the
+            settings' ``reset_threshold`` by default.
 
         Returns
         -------
@@ -267,7 +316,7 @@ class Mrls:
             return e
         inv_thr = self._inv_threshold
         if inv_thr is not None and self.samples - self._last_reset > self.settings.reset_holdoff:
-            w = e * inv_thr
+            w = e * inv_thr if reset_threshold is None else e / reset_threshold
             ratio = abs(float(w[_idamax(w)]))
             if ratio > 1.0:
                 # The sample that reveals the change (or an outlier) is not fitted, nor
@@ -276,8 +325,15 @@ class Mrls:
                 self.reset_covariance("prediction_error", ratio)
                 self._no_fit_until = self.samples + self._skip
                 return e
-        if self._use_dead_zone and (np.abs(e) <= self._dead_zone).all():
-            return e
+        dz = self._dead_zone if dead_zone is None else dead_zone
+        e_fit = e
+        if dead_zone is not None or self._use_dead_zone:
+            # the dead-zone function of robust adaptive control: only the part of the
+            # error beyond the zone is fitted, nothing when every output is inside it
+            excess = np.abs(e) - dz
+            if (excess <= 0.0).all():
+                return e
+            e_fit = np.copysign(np.maximum(excess, 0.0), e)
         Q, sigma = self._Q, self._sigma
         q = _dsymv(1.0, Q, psi)  # Q psi
         quad = _ddot(psi, q)
@@ -286,7 +342,7 @@ class Mrls:
             self.reset_covariance("numerical", quad if math.isfinite(quad) else 0.0)
             return e
         alpha = sigma / denom  # L = alpha q
-        _dger(alpha, q, e, a=self.theta, overwrite_a=1)  # (37)
+        _dger(alpha, q, e_fit, a=self.theta, overwrite_a=1)  # (37)
         _dsyr(-alpha, q, a=Q, overwrite_a=1)  # (38) without 1/gamma
         self._trace_q -= alpha * _ddot(q, q)
         sigma *= self._inv_gamma

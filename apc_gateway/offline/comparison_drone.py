@@ -13,7 +13,8 @@ Controllers
 -----------
 ``"mimo-apc"``
     The paper's controller: fixed model of eqs. (43)-(47) (:func:`paper_drone_arx`),
-    ``Np = 4``, first-order driver ``tau = 0.3 s`` per axis, no adaptation
+    ``Np = 4``, first-order driver ``tau = 0.3 s`` per axis (our choice: the paper does not
+    give it), no adaptation
     (:func:`~apc_gateway.offline.scenarios.drone_scenario`).
 ``"mimo-apc-adaptive"``
     The same controller started from a prior model about 30 % wrong (:func:`wrong_prior`:
@@ -36,8 +37,9 @@ The same flight, plant, box, model, ``Np = 4`` and adaptation for ``"mimo-apc"``
 ``"mimo-apc-adaptive"``, but each axis' first-order driver time constant is tuned by the
 PD's objective and constraint (:func:`tune_apc_driver`, :data:`DOCUMENTED_APC_TAUS`,
 :data:`TUNED_DRIVER_NOTE_MD`): minimum ITAE of that axis' flight step sizes, each 12 s
-from rest, overshoot at most 5 %. The main scenario keeps the paper's ``tau = 0.3 s``,
-so the PD there is tuned for the comparison's objective and the APC is not; this one
+from rest, overshoot at most 5 %. The main scenario keeps our ``tau = 0.3 s``,
+so the PD there is tuned for the comparison's objective and the APC is not (0.3 s is ours,
+not the paper's: it does not give the drone's driver); this one
 tunes both the same way (:func:`run_drone_tuned_driver`). Search in ``log tau`` over
 :data:`APC_TAU_BOUNDS` ``= [T/2, 3 s]``, 9-point grid then bounded Brent; result
 ``tau = 0.068 s`` for x and y and ``0.033 s`` (the lower bound) for z and yaw. The taus
@@ -98,7 +100,7 @@ __all__ = [
     "DOCUMENTED_PD_GAINS",
     "MPC_HORIZON",
     "MPC_R_GRID",
-    "PAPER_TAU",
+    "OUR_TAU",
     "SCENARIO",
     "SCENARIO_TUNED",
     "TUNED_CONTROLLERS",
@@ -128,8 +130,9 @@ TUNED_CONTROLLERS = ("mimo-apc", "mimo-apc-adaptive")
 """Controllers of :data:`SCENARIO_TUNED` (same names; the scenario carries the variant)."""
 U_MIN, U_MAX = -1.0, 1.0
 APC_HORIZON = 4
-PAPER_TAU = 0.3
-"""The paper's driver time constant (s), every axis, of the main scenario."""
+OUR_TAU = 0.3
+"""Our driver time constant (s), every axis, of the main scenario. The paper does not give
+the drone's driver block coefficients; 0.3 s is our choice (a^Np = e^-0.88 at Np = 4)."""
 APC_TAU_BOUNDS = (DRONE_SAMPLE_TIME / 2.0, 3.0)
 """Search interval of the driver time constant (s), see :func:`tune_apc_driver`."""
 OVERSHOOT_MAX = 5.0
@@ -170,7 +173,7 @@ TUNED_DRIVER_NOTE_MD = (
     "the setpoint itself at the end of the horizon (a^Np <= e^-8), so the lower bound is "
     "the 'as fast as the box allows' end. "
     f"Result: tau = {DOCUMENTED_APC_TAUS[0]:.4f} s for x and y (which share the plant and "
-    "the step sizes; step-test ITAE 0.506 against 0.699 at the paper's 0.3 s, overshoot "
+    "the step sizes; step-test ITAE 0.506 against 0.699 at our 0.3 s, overshoot "
     f"2.4 %) and tau = {DOCUMENTED_APC_TAUS[2]:.3f} s, the lower bound, for z and yaw, "
     "where the step-test ITAE keeps falling towards tau = 0 but by less than 0.05 %. The "
     "overshoot bound is not active on any axis. On the flight the tuned `mimo-apc` has "
@@ -315,7 +318,7 @@ def _apc_controller(taus: float | ArrayLike, adaptive: bool) -> MimoApc:
 
 
 def _apc_result(
-    adaptive: bool, setpoints: np.ndarray, taus: float | ArrayLike = PAPER_TAU
+    adaptive: bool, setpoints: np.ndarray, taus: float | ArrayLike = OUR_TAU
 ) -> ClosedLoopResult:
     return run_closed_loop(_apc_controller(taus, adaptive), DroneModel(), setpoints)
 
@@ -342,14 +345,14 @@ def simulate(
         ``"mpc-oracle"`` only; default the best of :func:`tune_mpc_r`.
     taus : float or array_like, shape (4,), optional
         ``"mimo-apc"`` and ``"mimo-apc-adaptive"`` only: driver time constant(s) in s;
-        default :data:`PAPER_TAU` on every axis.
+        default :data:`OUR_TAU` on every axis.
 
     Returns
     -------
     ClosedLoopResult
     """
     sp = drone_setpoints() if setpoints is None else np.asarray(setpoints, dtype=float)
-    tau = PAPER_TAU if taus is None else taus
+    tau = OUR_TAU if taus is None else taus
     if controller == "mimo-apc":
         return _apc_result(False, sp, tau)
     if controller == "mimo-apc-adaptive":

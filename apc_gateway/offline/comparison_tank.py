@@ -25,7 +25,8 @@ Controllers (all see the same plant, limits ``[0, 10] V`` and rate 1 V/s):
     Johansson's (2000) P- decentralised PI, rescaled by the ratio of static gains and time
     constants of the diagonal paths at the scenario's start conditions (the rule of
     :func:`~apc_gateway.baselines.johansson_pi`, evaluated for the scenario's flow ratios;
-    it equals ``johansson_pi`` for the named sets). Back-calculation anti-windup.
+    it equals ``johansson_pi`` for the named sets). Back-calculation anti-windup fed with
+    the rate-limited, clipped output (the actuator's 1 V/s is inside the PI).
 ``mpc-oracle``
     :class:`~apc_gateway.baselines.CondensedMpc` on the linearised four-state model at the
     start operating point, ZOH-discretised with scipy at ``T``; the oracle measures the four
@@ -398,8 +399,13 @@ def run_scenario(
     controller: str,
     prior: ArxModel | None = None,
     horizon: int | None = None,
+    apc_options: dict[str, Any] | None = None,
 ) -> ScenarioResult:
-    """Run one controller on one scenario (fits the prior and picks the horizon if needed)."""
+    """Run one controller on one scenario (fits the prior and picks the horizon if needed).
+
+    ``apc_options`` are extra keyword arguments of :class:`~apc_gateway.control.MimoApc`
+    for ``"mimo-apc-adaptive"`` (e.g. the noise filter of the trade-off curve).
+    """
     params = sc.plant_params()
     plant = QuadTankModel(params)
     v0 = np.asarray(params.v_nominal, dtype=float)
@@ -426,6 +432,7 @@ def run_scenario(
             offset="delta",
             y0=y0,
             u0=v0,
+            **(apc_options or {}),
         )
     elif controller == "siso-apc":
         assert prior is not None and horizon is not None
@@ -442,7 +449,10 @@ def run_scenario(
             u0=v0,
         )
     elif controller == "pi":
-        ctrl = DecentralizedPid(_pi_gains(params), SAMPLE_TIME, U_MIN, U_MAX, v0, y0=y0)
+        # the actuator's rate limit inside the PI, so its anti-windup sees it
+        ctrl = DecentralizedPid(
+            _pi_gains(params), SAMPLE_TIME, U_MIN, U_MAX, v0, y0=y0, rate_max=RATE_MAX
+        )
     elif controller == "mpc-oracle":
         ctrl = _OracleMpc(params, max(10, math.ceil(6.0 * T1 / SAMPLE_TIME)))
     else:
@@ -453,7 +463,6 @@ def run_scenario(
     es = np.zeros((N, 2))
     resets_seen = 0
     reset_times: list[float] = []
-    u_prev = v0.copy()
     valve_at = dict(valves)
     t0 = time.perf_counter()
     for k in range(N):
@@ -462,8 +471,6 @@ def run_scenario(
         ys[k] = y
         # the oracle MPC measures the four levels, the others the two outputs
         u = ctrl.step(plant.levels if controller == "mpc-oracle" else y, sp[k])
-        if controller == "pi":  # the PI has no rate limit of its own: the actuator's
-            u = np.clip(u, u_prev - RATE_MAX * SAMPLE_TIME, u_prev + RATE_MAX * SAMPLE_TIME)
         us[k] = u
         if adaptive:
             if controller == "siso-apc":
@@ -473,7 +480,6 @@ def run_scenario(
             if resets != resets_seen:
                 resets_seen = resets
                 reset_times.append(k * SAMPLE_TIME)
-        u_prev = np.asarray(u, dtype=float)
         y = plant.step(u, SAMPLE_TIME)
     runtime = time.perf_counter() - t0
     t = SAMPLE_TIME * np.arange(N)

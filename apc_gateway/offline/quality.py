@@ -298,7 +298,7 @@ def _drone_section(rows: list[Row]) -> list[str]:
         for (axis, ctrl), v in PAPER_TABLE_1.items()
     )
     by = {(r.controller, r.output): r for r in rows}
-    checks = _target_lines(by, "MIMO-APC (paper's driver)")
+    checks = _target_lines(by, "MIMO-APC (our driver tau = 0.3 s)")
     for axis in ("x", "y"):
         pd, mpc = by.get(("pd", axis)), by.get(("mpc-oracle", axis))
         if pd and mpc:
@@ -345,8 +345,9 @@ def _drone_section(rows: list[Row]) -> list[str]:
         "### Controllers and how each was tuned",
         "",
         "- `mimo-apc`: the paper's fixed model, eqs. (43)-(47), Np = 4, first-order driver "
-        "with tau = 0.3 s per axis, no adaptation (`drone_scenario`). The paper's setting, "
-        f"not retuned here; `{DRONE_TUNED_SCENARIO}` below tunes tau by the PD's own "
+        "with tau = 0.3 s per axis, no adaptation (`drone_scenario`). tau = 0.3 s is our "
+        "setting: the paper does not give the drone's driver coefficients. It is not "
+        f"retuned here; `{DRONE_TUNED_SCENARIO}` below tunes tau by the PD's own "
         "objective and method.",
         "- `mimo-apc-adaptive`: the same controller from a prior model about 30 % wrong "
         "(`wrong_prior`: every B_i x 1.3; per axis the near-unit pole kept and the fast "

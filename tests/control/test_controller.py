@@ -31,6 +31,7 @@ def _drone_controller(adaptation=None):
         driver=DriverBlock.first_order(0.3, T, 4, outputs=4),
         limits=ActuatorLimits(-1.0, 1.0, size=4),
         adaptation=adaptation,
+        offset="none",
     )
 
 
@@ -112,7 +113,7 @@ def test_without_a_remedy_the_offset_stays(rng):
     model = _affine_plant(rng)
     y_offset = np.array([5.0, 3.0])
     driver = DriverBlock.first_order(2.0, 1.0, 4, outputs=2)
-    ctrl = MimoApc(model, horizon=4, sample_time=1.0, driver=driver, y0=y_offset)
+    ctrl = MimoApc(model, horizon=4, sample_time=1.0, driver=driver, offset="none", y0=y_offset)
     err = _run_affine(ctrl, model, y_offset, np.array([0.4, -0.3]), 150, 400, rng)
     assert np.max(np.abs(err[-20:])) > 0.05
 
@@ -137,7 +138,13 @@ def test_model_learns_from_the_clipped_input_not_the_law_output(rng):
         sample_time=1.0,
         driver=DriverBlock.first_order(0.5, 1.0, 3, outputs=2),
         limits=ActuatorLimits(-0.3, 0.3, size=2),
-        adaptation=AdaptationSettings(forgetting=1.0, p0=1e4),
+        # noise-free identification from random moves: no noise dead zone (the output is
+        # not smooth at the sampling rate, see docs/control.md)
+        adaptation=AdaptationSettings(
+            forgetting=1.0, p0=1e4, dead_zone_sigma=0.0, excitation_sigma=0.0
+        ),
+        offset="none",
+        saturation_aware=False,  # clip only: the law's output is then never applied
     )
     yh = np.zeros((2, 2))
     uh = np.zeros((2, 2))
@@ -162,7 +169,8 @@ def test_track_learns_from_the_manual_input(rng):
         horizon=4,
         sample_time=1.0,
         driver=DriverBlock.first_order(2.0, 1.0, 4, outputs=2),
-        adaptation=AdaptationSettings(p0=1e4),
+        adaptation=AdaptationSettings(p0=1e4, dead_zone_sigma=0.0, excitation_sigma=0.0),
+        offset="none",
     )
     yh, uh = np.zeros((2, 2)), np.zeros((2, 2))
     for _ in range(300):
@@ -184,6 +192,7 @@ def test_rate_limit_bounds_each_move():
         limits=ActuatorLimits(0.0, 10.0, rate_max=2.0, size=1),
         u0=[1.0],
         y0=[5.0],
+        offset="none",
     )
     u = ctrl.step([5.0], [50.0])
     assert u[0] == pytest.approx(2.0)  # 1 V + 2 V/s * 0.5 s
@@ -239,6 +248,7 @@ def test_bumpless_transfer_from_manual_to_auto(rng):
         sample_time=1.0,
         driver=DriverBlock.first_order(2.0, 1.0, 4, outputs=2),
         limits=ActuatorLimits(-10.0, 10.0, size=2),
+        offset="none",
     )
     yh, uh = np.zeros((2, 2)), np.zeros((2, 2))
     u_manual = np.array([0.7, -0.4])
@@ -249,7 +259,11 @@ def test_bumpless_transfer_from_manual_to_auto(rng):
     ysp = np.array([2.0, 1.0])
     y = model.predict_one(yh, uh)
     reference = MimoApc(
-        model, horizon=4, sample_time=1.0, driver=DriverBlock.first_order(2.0, 1.0, 4, outputs=2)
+        model,
+        horizon=4,
+        sample_time=1.0,
+        driver=DriverBlock.first_order(2.0, 1.0, 4, outputs=2),
+        offset="none",
     )
     reference.restore(ctrl.state())
     jump = np.max(np.abs(reference.step(y, ysp) - u_manual))

@@ -33,7 +33,14 @@ def tank_like(g1: float, g2: float) -> ArxModel:
 
 def simulate(model: ArxModel, horizon: int, samples: int = 400) -> np.ndarray:
     """Regulate the model itself from y = (1, -0.5) to 0 with MimoApc; return |y| per sample."""
-    ctrl = MimoApc(model, horizon=horizon, sample_time=1.0, driver=driver(horizon))
+    ctrl = MimoApc(
+        model,
+        horizon=horizon,
+        sample_time=1.0,
+        driver=driver(horizon),
+        offset="none",
+        noise_filter_s=0.0,
+    )
     yh = np.zeros((model.n, 2))
     yh[:] = [1.0, -0.5]
     uh = np.zeros((model.m, 2))
@@ -68,7 +75,8 @@ def test_incremental_radius_matches_simulated_decay() -> None:
     model = ArxModel([[[a]]], [[[b]]])  # increments model Dy = a Dy(-1) + b Du(-1)
     drv = driver(Np, outputs=1)
     rho = closed_loop_spectral_radius(model, Np, drv, incremental=True)
-    ctrl = MimoApc(model, horizon=Np, sample_time=1.0, driver=drv, offset="delta")
+    # the analysis is of the paper's law (no observer polynomial: noise_filter_s=0)
+    ctrl = MimoApc(model, horizon=Np, sample_time=1.0, driver=drv, offset="delta", noise_filter_s=0)
     y, yp, up, ys = 1.0, 1.0, 0.0, []
     for _ in range(60):
         u = float(ctrl.step([y], [0.0])[0])

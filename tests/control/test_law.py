@@ -23,7 +23,9 @@ def test_law_puts_prediction_on_the_desired_trajectory(rng, r, s, n, m, horizon)
     model = random_stable_arx(rng, r, s, n, m)
     T = 0.5
     driver = DriverBlock.first_order(2.0, T, horizon, outputs=r)
-    ctrl = MimoApc(model, horizon=horizon, sample_time=T, driver=driver)
+    ctrl = MimoApc(
+        model, horizon=horizon, sample_time=T, driver=driver, offset="none", noise_filter_s=0.0
+    )
     coeffs = prediction_coefficients(model, horizon)
     y_hist = np.zeros((n, r))
     u_past = np.zeros((m, s))

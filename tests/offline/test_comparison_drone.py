@@ -204,7 +204,7 @@ def test_documented_taus_meet_the_overshoot_bound_and_beat_the_paper_tau() -> No
     for axis, tau in enumerate(cd.DOCUMENTED_APC_TAUS):
         assert lo * (1 - 1e-9) <= tau <= hi, axis
         j, os_ = cd.score_apc_steps(axis, tau)
-        j_paper, _ = cd.score_apc_steps(axis, cd.PAPER_TAU)
+        j_paper, _ = cd.score_apc_steps(axis, cd.OUR_TAU)
         assert math.isfinite(j) and os_ <= 5.0, axis
         assert j < 0.9 * j_paper, axis  # measured 28-59 % below
 

@@ -1,0 +1,158 @@
+"""Persistence and history handling of :class:`~apc_gateway.control.MimoApc` (private).
+
+Kept apart from the control law so that each module has one purpose: what is saved, what
+a stored state must match, and how the histories are refilled after a gap.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from ._checks import as_finite_vector
+from .errors import DimensionError
+
+if TYPE_CHECKING:  # pragma: no cover
+    from .controller import MimoApc
+
+__all__ = ["ControllerStateMixin", "expansion_matrix"]
+
+
+def expansion_matrix(r: int, s: int, n: int, m: int) -> np.ndarray:
+    """Matrix ``T`` with ``[A'_1..A'_{n+1} | B'_1..B'_{m+1}] = Theta_delta^T T + [I 0..]``.
+
+    ``A'_1 = I + A_1``, ``A'_i = A_i - A_{i-1}``, ``A'_{n+1} = -A_n`` (likewise for B);
+    shape ``(r n + s m, r (n+1) + s (m+1))``. Its product with the absolute regressor,
+    ``T @ x``, is the increments regressor ``[Dy(k-1)..Dy(k-n) | Du..]``.
+    """
+    T = np.zeros((r * n + s * m, r * (n + 1) + s * (m + 1)))
+    eye_r, eye_s = np.eye(r), np.eye(s)
+    for i in range(n):
+        T[i * r : (i + 1) * r, i * r : (i + 1) * r] = eye_r
+        T[i * r : (i + 1) * r, (i + 1) * r : (i + 2) * r] = -eye_r
+    rA, cA = r * n, r * (n + 1)
+    for i in range(m):
+        T[rA + i * s : rA + (i + 1) * s, cA + i * s : cA + (i + 1) * s] = eye_s
+        T[rA + i * s : rA + (i + 1) * s, cA + (i + 1) * s : cA + (i + 2) * s] = -eye_s
+    return T
+
+
+class ControllerStateMixin:
+    """``state`` / ``restore`` / ``structure`` / ``reset_history`` of the controller."""
+
+    def state(self: MimoApc) -> Mapping[str, object]:  # type: ignore[misc]
+        """Return everything needed to warm-start an identical controller."""
+        obs = self._observer
+        return {
+            "structure": self.structure(),
+            "estimator": self._mrls.state(),
+            "x": self._x.copy(),
+            "driver_y": self._driver_y.copy(),
+            "driver_sp": self._driver_sp.copy(),
+            "u": self._u.copy(),
+            "sample": self._sample,
+            "bumpless": {
+                "total": self._bumpless_total,
+                "left": self._bumpless_left,
+                "offset": None if self._bumpless_offset is None else self._bumpless_offset.copy(),
+            },
+            "observer": None if obs is None else {"t": obs.t.copy(), "z": obs.z.copy()},
+            "noise": self.noise.state(),
+        }
+
+    def structure(self: MimoApc) -> dict[str, object]:  # type: ignore[misc]
+        """The model structure a stored state must match to be restored."""
+        return {
+            "r": self.r,
+            "s": self.s,
+            "n": self.n,
+            "m": self.m,
+            "horizon": self.horizon,
+            "offset": self.offset,
+            "driver_p": self.driver.p,
+            "driver_q": self.driver.q,
+        }
+
+    def reset_history(self: MimoApc, y0: ArrayLike, u0: ArrayLike) -> None:  # type: ignore[misc]
+        """Refill every history with a constant operating point (after a restart or gap).
+
+        Parameters
+        ----------
+        y0 : array_like, shape (r,)
+        u0 : array_like, shape (s,)
+        """
+        yk = as_finite_vector(y0, self.r, "y0")
+        uk = as_finite_vector(u0, self.s, "u0")
+        self._x[: self._dA] = np.tile(yk, self._na)
+        self._x[self._dA : self._dA + self._dB] = np.tile(uk, self._ma)
+        self._driver_y[:] = yk
+        self._driver_sp[:] = yk
+        self._sp = yk
+        self._yd = yk.copy()
+        self._u = uk
+        self._u_law = uk
+        self._bumpless_total = 0
+        self._reset_filters(yk, uk)
+
+    def restore(self: MimoApc, state: Mapping[str, Any]) -> None:  # type: ignore[misc]
+        """Restore a state from :meth:`state`.
+
+        States saved before the observer and the noise estimate existed restore too: the
+        filtered histories then start at rest at the stored last output and input, and
+        the noise estimate starts afresh.
+
+        Raises
+        ------
+        DimensionError
+            If the stored structure differs from this controller's.
+        """
+        if dict(state["structure"]) != self.structure():
+            raise DimensionError(
+                f"stored controller structure {state['structure']} differs from {self.structure()}"
+            )
+        arrays = {
+            key: np.array(state[key], dtype=float) for key in ("x", "driver_y", "driver_sp", "u")
+        }
+        for key, arr in arrays.items():
+            current = getattr(self, "_" + key)
+            if arr.shape != current.shape or not np.isfinite(arr).all():
+                raise DimensionError(f"stored {key} has shape {arr.shape}, need {current.shape}")
+        self._mrls.restore(state["estimator"])
+        for key, arr in arrays.items():
+            setattr(self, "_" + key, arr)
+        self._sample = int(state["sample"])
+        bump = state.get("bumpless") or {}
+        self._bumpless_total = int(bump.get("total", 0))
+        self._bumpless_left = int(bump.get("left", 0))
+        offset = bump.get("offset")
+        self._bumpless_offset = None if offset is None else np.array(offset, dtype=float)
+        self._refresh_model()
+        y_last = self._x[: self.r].copy()
+        u_last = self._u.copy()
+        self._sp = y_last.copy()
+        self._yd = y_last.copy()
+        obs, stored = self._observer, state.get("observer")
+        if obs is not None:
+            z = None if not stored else np.array(stored["z"], dtype=float)
+            same = (
+                stored
+                and np.array_equal(np.array(stored["t"], dtype=float), obs.t)
+                and z is not None
+                and z.shape == obs.z.shape
+                and np.isfinite(z).all()
+            )
+            if same:
+                obs.z[:] = z
+            else:  # another filter (or none) when saved: start it at rest
+                obs.reset(y_last, u_last)
+        noise = state.get("noise")
+        if noise:
+            try:
+                self.noise.restore(noise)
+            except ValueError:
+                self.noise.reset()
+        else:
+            self.noise.reset()
