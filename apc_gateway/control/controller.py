@@ -331,9 +331,11 @@ class MimoApc(ControllerStateMixin):
         self.operating_limits = OperatingLimits(low, high, self.r)
 
     def predict_output(self) -> np.ndarray:
-        """A-priori one-step prediction of ``y(k)`` from the current histories, ``(r,)``.
+        """A-priori prediction of the next output ``y(k+1)`` from the histories, ``(r,)``.
 
-        Call it before :meth:`step` / :meth:`track` of sample ``k``; no state changes.
+        Valid after :meth:`step` or :meth:`track` at sample ``k`` (the input ``u(k)`` is
+        in the regressor); it is the prediction the estimator compares ``y(k+1)`` with.
+        Changes nothing.
         """
         return self._M @ self._x
 
