@@ -45,10 +45,11 @@ from .constrained import (
 from .diagnostics import ControllerDiagnostics
 from .driver import DriverBlock
 from .errors import DimensionError, ParameterError
+from .gating import AdaptationGate
 from .law import LawFactor, LawStatus, factorize_law
 from .limits import ActuatorLimits
 from .mrls import AdaptationEvent, AdaptationSettings, Mrls
-from .noise import NoiseEstimator, prediction_error_std
+from .noise import NoiseEstimator
 from .observer import FilteredPredictor, observer_polynomial
 from .prediction import HorizonPredictor
 from .setpoints import OperatingLimits, SetpointClamp
@@ -58,6 +59,14 @@ __all__ = ["ControllerDiagnostics", "MimoApc", "OffsetMode"]
 _ddot, _dgemv = blas.ddot, blas.dgemv
 
 OffsetMode = Literal["none", "bias", "delta"]
+
+_RESOLVE_RCOND = 0.2
+"""Below this reciprocal condition number of ``H`` (``sigma_min / sigma_max``, without the
+priority weights) the law is not solved again for
+saturated inputs, only clipped: the inputs then act on the outputs nearly in one
+direction, and replacing a saturated one by the others trades the outputs' difference for
+their common mode (measured on the non-minimum-phase Johansson P+ tank, rcond(H) = 0.05 at
+Np = 134: the re-solve oscillates between the pump limits after the valve change)."""
 
 
 def _vector(value: ArrayLike, size: int, name: str) -> np.ndarray:
@@ -221,7 +230,7 @@ class MimoApc(ControllerStateMixin):
             self._eye_r = np.eye(r)
             self._expand = expansion_matrix(r, s, n, m)
         self.noise = NoiseEstimator(r)
-        self._dead_zone = np.zeros(r)
+        self._gate = None if adaptation is None else AdaptationGate(r, adaptation, self.noise)
 
         self._driver_y = np.tile(y_init, (driver.p, 1))
         self._driver_sp = np.tile(y_init, (driver.q, 1))
@@ -229,6 +238,7 @@ class MimoApc(ControllerStateMixin):
         self._sample = 0
         self._law: LawFactor | None = None
         self._F = np.zeros((s, r))
+        self._h_rcond = 0.0
         self._sp = y_init.copy()
         self._clamp = SetpointClamp(y_init.copy(), np.zeros(r, dtype=bool), y_init.copy())
         self._bumpless_total = 0
@@ -315,7 +325,7 @@ class MimoApc(ControllerStateMixin):
             approach_scale=float(self._alpha),
             setpoint_clamped=tuple(bool(v) for v in self._clamp.clamped),
             noise_std=tuple(float(v) for v in self.noise.std),
-            dead_zone=tuple(float(v) for v in self._dead_zone),
+            dead_zone=tuple(float(v) for v in self._gate.error_band) if self._gate else (),
         )
 
     def desired(self) -> np.ndarray:
@@ -334,9 +344,15 @@ class MimoApc(ControllerStateMixin):
         """A-priori prediction of the next output ``y(k+1)`` from the histories, ``(r,)``.
 
         Valid after :meth:`step` or :meth:`track` at sample ``k`` (the input ``u(k)`` is
-        in the regressor); it is the prediction the estimator compares ``y(k+1)`` with.
+        in the regressor); the current model's one-step prediction. With a noise filter
+        it is computed from the filtered histories (:meth:`~.observer.FilteredPredictor.
+        one_step`: the same value for data that obey the model, without the noise of the
+        last samples, which a prediction fed back on itself would otherwise integrate);
+        without one it is the prediction the estimator compares ``y(k+1)`` with.
         Changes nothing.
         """
+        if self._observer is not None:
+            return self._observer.one_step(self._M)
         return self._M @ self._x
 
     def drain_events(self) -> list[AdaptationEvent]:
@@ -405,7 +421,7 @@ class MimoApc(ControllerStateMixin):
             u_cmd = self._bumpless(u_law, u_prev)
         else:
             u_cmd = u_law
-            if self.saturation_aware and self._law.status is not LawStatus.SINGULAR:
+            if self.saturation_aware and self._h_rcond >= _RESOLVE_RCOND:
                 # range limits only: a rate limit binds for a sample or two on every
                 # transient, and re-solving for it would let the low-priority outputs
                 # give way each time (docs/control.md); it is clipped below
@@ -510,17 +526,17 @@ class MimoApc(ControllerStateMixin):
         x, r, dA = self._x, self.r, self._dA
         est = self._mrls
         self.noise.update(yk)
-        dz, thr = self._noise_zones()
-        st = self._settings
-        if st is not None and (st.dead_zone_sigma > 0 or st.excitation_sigma > 0):
-            adapt = adapt and self.noise.ready  # the gates need the noise level
-            if adapt and st.excitation_sigma > 0:
-                adapt = self._excited(yk, st.excitation_sigma)
+        fit, thr = True, None
+        if self._gate is not None:
+            e = yk - self._M @ x  # the a-priori error the estimator will compute
+            A = self._M[:, :dA].reshape(r, self._na, r).transpose(1, 0, 2)
+            decision = self._gate.decide(e, A, yk - x[dA - r : dA])
+            fit, thr = decision.fit, decision.reset_threshold
         if self.offset == "delta":
             # psi_delta = T_expand x by construction of the expansion matrix
-            est.update(self._expand @ x, yk - x[:r], adapt=adapt, dead_zone=dz, reset_threshold=thr)
+            est.update(self._expand @ x, yk - x[:r], adapt=adapt, fit=fit, reset_threshold=thr)
         else:
-            est.update(x, yk, adapt=adapt, dead_zone=dz, reset_threshold=thr)
+            est.update(x, yk, adapt=adapt, fit=fit, reset_threshold=thr)
         if est.updated:
             self._refresh_model()
         self._sample += 1
@@ -538,30 +554,6 @@ class MimoApc(ControllerStateMixin):
             dy[1:] = dy[:-1]
         dy[0] = yk
 
-    def _noise_zones(self) -> tuple[np.ndarray | None, np.ndarray | None]:
-        """Dead zone and reset threshold of this sample from the noise estimate."""
-        st = self._settings
-        if st is None or (st.dead_zone_sigma <= 0 and st.reset_sigma <= 0):
-            return None, None
-        A = self._M[:, : self._dA].reshape(self.r, self._na, self.r).transpose(1, 0, 2)
-        sigma_e = prediction_error_std(A, self.noise.std)
-        base = broadcast_vector(st.dead_zone, self.r, "dead_zone")
-        dz = np.maximum(base, st.dead_zone_sigma * sigma_e)
-        self._dead_zone = dz
-        thr = None
-        if st.reset_threshold is not None and st.reset_sigma > 0:
-            base_thr = broadcast_vector(st.reset_threshold, self.r, "reset_threshold")
-            thr = np.maximum(base_thr, st.reset_sigma * sigma_e)
-        return dz, thr
-
-    def _excited(self, yk: np.ndarray, sigmas: float) -> bool:
-        """Information gate: the output increments of this sample exceed the noise."""
-        sd = self.noise.std
-        if not (sd > 0).all():
-            return True  # no noise seen on some output: every change is information
-        change = (yk - self._x[self._dA - self.r : self._dA]) / sd  # y(k) - y(k-na)
-        return bool(np.mean(change * change) >= 2.0 * sigmas * sigmas)
-
     def _free_response(self) -> np.ndarray:
         if self._observer is not None:
             return self._observer.free_response()
@@ -570,7 +562,11 @@ class MimoApc(ControllerStateMixin):
     def _factorize(self) -> LawFactor:
         """Factorise the priority-weighted ``H``; set the law's gain ``F``."""
         p = self.priority
-        factor = factorize_law(p[:, None] * self._predictor.H, self.rcond_min)
+        H = self._predictor.H
+        with np.errstate(all="ignore"):
+            sv = np.linalg.svd(H, compute_uv=False) if np.isfinite(H).all() else np.zeros(1)
+        self._h_rcond = float(sv[-1] / sv[0]) if sv.size and sv[0] > 0 else 0.0
+        factor = factorize_law(p[:, None] * H, self.rcond_min)
         singular = factor.status is LawStatus.SINGULAR
         self._F = np.zeros_like(self._F) if singular else factor.W * p[None, :]
         if self.move_suppression > 0.0 and not singular:
@@ -615,3 +611,5 @@ class MimoApc(ControllerStateMixin):
         if self._observer is not None:
             self._observer.reset(y0, u0)
         self.noise.restart_differences()
+        if self._gate is not None:
+            self._gate.restart()

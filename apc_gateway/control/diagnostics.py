@@ -26,7 +26,8 @@ class ControllerDiagnostics:
     adapted : bool
         Whether the estimator updated Theta at the last sample.
     h_rcond : float
-        Reciprocal condition number of ``H`` at the last ``step`` (1 is best).
+        Reciprocal condition number of the priority-weighted ``H`` at the last ``step``
+        (1 is best; equal weights: of ``H``).
     law_status : str
         ``"ok"``, ``"ill_conditioned"`` or ``"singular"`` (see
         :class:`~apc_gateway.control.law.LawStatus`).
@@ -47,7 +48,9 @@ class ControllerDiagnostics:
         Online estimate of the measurement noise of each output (standard deviation,
         output units; 0 until enough samples were seen).
     dead_zone : tuple of float
-        The estimator's dead zone per output at the last sample (output units).
+        The noise band of the averaged prediction error at the last sample (output units):
+        the estimator fits a sample only when the averaged error leaves it (and the
+        outputs moved beyond noise); empty without adaptation.
     """
 
     sample: int

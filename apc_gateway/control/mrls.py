@@ -24,12 +24,9 @@ Supervision, evaluated every sample in this order:
    (noise must not drive the estimate), and only the excess ``|e_i| - dead_zone_i`` is
    fitted otherwise: the dead-zone function of robust adaptive control (Egardt 1979,
    *Stability of Adaptive Controllers*, Springer LNCIS 20; Peterson and Narendra 1982,
-   *Bounded error adaptive control*, IEEE TAC 27(6), 1161-1168). The controller sets the
-   zone relative to the noise it estimates online (``dead_zone_sigma``): updates are
-   gated on the information a sample carries beyond what noise explains, Astrom and
-   Wittenmark's "conditional updating" (*Adaptive Control*, 2nd ed., 1995, sec. 11.4;
-   Hagglund and Astrom 2000, *Supervision of adaptive control algorithms*, Automatica
-   36(8), 1171-1180).
+   *Bounded error adaptive control*, IEEE TAC 27(6), 1161-1168). The controller adds the
+   information gate of :mod:`~apc_gateway.control.gating` (``fit=False``: supervised but
+   not fitted), with a dead zone relative to the noise it estimates online.
 3. **Trace bound**: with ``gamma < 1`` and poor excitation ``P`` grows as ``gamma^-k``
    (covariance wind-up); ``P`` is scaled down whenever ``trace(P) > trace_max``.
 4. **Numerical guard**: ``psi^T P psi < 0`` (``P`` lost definiteness through rounding,
@@ -84,36 +81,24 @@ class AdaptationSettings:
         No update while every ``|e_i|`` is at most this (output units); 0 disables. Only
         the part of an error beyond the zone is fitted (the dead-zone function).
     dead_zone_sigma : float
-        Dead zone relative to the noise, in standard deviations of the noise the
-        prediction error carries (:func:`~apc_gateway.control.noise.prediction_error_std`
-        of the online noise estimate); the zone of output ``i`` is
-        ``max(dead_zone_i, dead_zone_sigma * sigma_e_i)``. Applied by
-        :class:`~apc_gateway.control.MimoApc`, which estimates the noise (a bare
-        :class:`Mrls` takes the zone as an argument of :meth:`Mrls.update`); 0 disables.
-        3 lets about 0.3 % of pure-noise samples through per output, each with only its
-        excess fitted.
+        The noise-relative dead zone (applied by :class:`~apc_gateway.control.MimoApc`,
+        :mod:`~apc_gateway.control.gating`): a sample is fitted only when the prediction
+        error averaged over ``error_window`` samples exceeds this many standard
+        deviations of the average that the estimated measurement noise alone causes. 0
+        disables.
+    error_window : int
+        Samples of that average (8: noise averages out, a wrong model's correlated errors
+        do not).
     reset_sigma : float
-        The reset threshold is at least this many standard deviations of the prediction
-        error's noise (so noise alone does not reset the covariance); 0 disables.
+        The reset threshold is at least this many standard deviations of the one-step
+        prediction error's noise (so noise alone does not reset the covariance); 0
+        disables.
     excitation_sigma : float
         Information gate (applied by :class:`~apc_gateway.control.MimoApc`): a sample is
-        fitted only when the output increments in its regressor and target,
-        ``Dy(k) .. Dy(k-n)``, carry more than noise: their mean square over the outputs,
-        each in units of its noise variance ``2 sigma_j^2``, must be at least
-        ``excitation_sigma^2`` (1 on average for noise alone). Quiet operation at a
-        constant setpoint then fits nothing, however long it lasts; 0 disables.
-    frozen : bool
-        Start with adaptation frozen (prediction errors are still computed).
-    reset_skip : int or None
-        Samples after an error-triggered reset that are not fitted either (nor supervised).
-        The sample that triggered the reset is never fitted, but it stays in the regressor
-        of the next ``n`` samples (``n`` the output order of the model; in the increments
-        form a one-sample spike enters two increments, so ``n + 1``); fitting those would
-        teach the fresh, large covariance the outlier (measured on the paper's tank with a
-        +0.3 V step on a level sensor, ``tests/offline/test_supervision_outlier.py``: the
-        next setpoint step overshoots 25.6 % with 0, 0.0 % with 2). ``None`` selects ``n``,
-        ``n + 1`` in the increments form (:class:`~apc_gateway.control.MimoApc` fills it
-        in; a bare :class:`Mrls` treats ``None`` as 0).
+        fitted only when the outputs moved over the regressor's window by more than
+        noise, ``mean_j ((y_j(k) - y_j(k-n)) / sigma_j)^2 >= 2 excitation_sigma^2``.
+        Quiet operation at a constant setpoint then fits nothing, however long it lasts;
+        0 disables.
     """
 
     forgetting: float = 1.0
@@ -125,6 +110,7 @@ class AdaptationSettings:
     frozen: bool = False
     reset_skip: int | None = None
     dead_zone_sigma: float = 3.0
+    error_window: int = 8
     reset_sigma: float = 6.0
     excitation_sigma: float = 3.0
 
@@ -138,6 +124,7 @@ class AdaptationSettings:
         positive_int(self.reset_holdoff, "reset_holdoff", minimum=0)
         if self.reset_skip is not None:
             positive_int(self.reset_skip, "reset_skip", minimum=0)
+        positive_int(self.error_window, "error_window")
         for name in ("dead_zone_sigma", "reset_sigma", "excitation_sigma"):
             v = getattr(self, name)
             if not (isinstance(v, int | float) and math.isfinite(v) and v >= 0.0):
@@ -278,6 +265,7 @@ class Mrls:
         y: np.ndarray,
         *,
         adapt: bool = True,
+        fit: bool = True,
         dead_zone: np.ndarray | None = None,
         reset_threshold: np.ndarray | None = None,
     ) -> np.ndarray:
@@ -292,6 +280,9 @@ class Mrls:
         adapt : bool
             ``False`` only computes the prediction error: no supervision, no update (as
             when frozen).
+        fit : bool
+            ``False`` runs the supervision (the covariance reset) but fits nothing: the
+            sample carries no information (the controller's gate).
         dead_zone : ndarray, shape (r,), optional
             Dead zone of this sample (output units), e.g. relative to the estimated
             noise; the settings' ``dead_zone`` by default.
@@ -325,6 +316,8 @@ class Mrls:
                 self.reset_covariance("prediction_error", ratio)
                 self._no_fit_until = self.samples + self._skip
                 return e
+        if not fit:
+            return e
         dz = self._dead_zone if dead_zone is None else dead_zone
         e_fit = e
         if dead_zone is not None or self._use_dead_zone:

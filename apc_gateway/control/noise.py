@@ -56,8 +56,10 @@ class NoiseEstimator:
     smoothing and minimum statistics*, IEEE Trans. Speech Audio Process. 9(5), 504-512):
     the plant's own motion (steps, manoeuvres) is intermittent and raises some blocks,
     the noise floor is in all of them. An increase of the noise level shows after
-    ``blocks`` blocks, a decrease after one. Before the first block completes, the
-    median of the samples so far is used (from ``min_samples`` on).
+    ``blocks + 1`` blocks (the one in progress at the change is mixed), a decrease after
+    two. A single estimate scatters by about 10 % (min of four medians of 64). Before the
+    first block completes, the median of the samples so far is used (from
+    ``min_samples`` on).
 
     Parameters
     ----------

@@ -26,7 +26,7 @@ properties (tested):
   filtered, and noise is attenuated above the filter's corner.
 
 The state is ``z(k) = [y_f(k) .. y_f(k-Ly+1) | u_f(k-1) .. u_f(k-Lu) | 1]`` with
-``Ly = max(na, nt + 1)`` and ``Lu = max(ma - 1, nt, 1)``; it is part of the controller's
+``Ly = max(na, nt + 1)`` and ``Lu = max(ma, nt, 1)``; it is part of the controller's
 state. This module knows nothing of the controller: it is given the absolute model rows.
 """
 
@@ -115,7 +115,7 @@ class FilteredPredictor:
         self.gain = 1.0 + float(tc.sum())  # T(1)
         self.bias = bool(bias)
         self.Ly = Ly = max(na, nt + 1)
-        self.Lu = Lu = max(ma - 1, nt, 1)
+        self.Lu = Lu = max(ma, nt, 1)
         self._ub = r * Ly  # first u_f column
         self.dz = dz = r * Ly + s * Lu + 1
         self.z = np.zeros(dz)
@@ -195,6 +195,20 @@ class FilteredPredictor:
         uf = u - self.t @ z[ub : ub + self.nt * s].reshape(self.nt, s)
         z[ub + s : end] = z[ub : end - s].copy()
         z[ub : ub + s] = uf
+
+    def one_step(self, M: np.ndarray) -> np.ndarray:
+        """``y^(k+1)`` after :meth:`push_input` of ``u(k)``, from the filtered data, ``(r,)``.
+
+        ``T(q^-1)`` applied to ``y_f^(k+1) = [A | B | c / T(1)] [y_f(k..) | u_f(k..) | 1]``;
+        it equals the raw one-step prediction for data that obey the model, with the noise
+        of the last measurements filtered.
+        """
+        r, s, na, ma, ub = self.r, self.s, self.na, self.ma, self._ub
+        z, dA = self.z, r * na
+        yf = M[:, :dA] @ z[:dA] + M[:, dA : dA + s * ma] @ z[ub : ub + s * ma]
+        if self.bias:
+            yf = yf + M[:, -1] / self.gain
+        return yf + self.t @ z[: self.nt * r].reshape(self.nt, r)
 
     def free_response(self) -> np.ndarray:
         """``y^(k+Np)`` with ``u* = 0`` from the current filtered state, shape ``(r,)``."""

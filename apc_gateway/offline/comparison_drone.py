@@ -156,7 +156,7 @@ DOCUMENTED_PD_GAINS = (
 )
 """The tuned drone PD gains as documented (x, y, z, yaw); :func:`tune_drone_pd` recomputes."""
 
-DOCUMENTED_APC_TAUS = (0.06802, 0.06802, 0.033, 0.033)
+DOCUMENTED_APC_TAUS = (0.06958, 0.06958, 0.033, 0.033)
 """Tuned driver time constants (s) as documented (x, y, z, yaw); :func:`tune_apc_driver`
 recomputes. z and yaw sit on the lower bound of :data:`APC_TAU_BOUNDS`."""
 
@@ -173,15 +173,14 @@ TUNED_DRIVER_NOTE_MD = (
     "the setpoint itself at the end of the horizon (a^Np <= e^-8), so the lower bound is "
     "the 'as fast as the box allows' end. "
     f"Result: tau = {DOCUMENTED_APC_TAUS[0]:.4f} s for x and y (which share the plant and "
-    "the step sizes; step-test ITAE 0.506 against 0.699 at our 0.3 s, overshoot "
-    f"2.4 %) and tau = {DOCUMENTED_APC_TAUS[2]:.3f} s, the lower bound, for z and yaw, "
-    "where the step-test ITAE keeps falling towards tau = 0 but by less than 0.05 %. The "
-    "overshoot bound is not active on any axis. On the flight the tuned `mimo-apc` has "
-    "ITAE 51.62 (x) and 70.59 (y), 1.2 % and 0.6 % below the PD's 52.23 and 70.99, and "
-    "ISE within 0.6 % of the MPC oracle's on x and y; on yaw its ITAE stays 21 % above "
-    "the PD's. `mimo-apc-adaptive` uses the same taus, "
-    "which were tuned on the fixed model. On the flight it overshoots 7.3 % on x and y "
-    "and 18.6 % on yaw, so it breaks the 5 % bound the tuning enforced."
+    "the step sizes; step-test ITAE 0.506 against 0.698 at our 0.3 s, overshoot "
+    f"2.5 %) and tau = {DOCUMENTED_APC_TAUS[2]:.3f} s, the lower bound, for z and yaw, "
+    "where the step-test ITAE keeps falling towards tau = 0. The overshoot bound is not "
+    "active on any axis. On the flight the tuned `mimo-apc` has ITAE 51.64 (x) and 70.60 "
+    "(y), 1.1 % and 0.5 % below the PD's 52.23 and 70.99, and ISE within 0.6 % of the MPC "
+    "oracle's on x and y; on yaw its ITAE stays 21 % above the PD's. `mimo-apc-adaptive` "
+    "uses the same taus, which were tuned on the fixed model. On the flight it overshoots "
+    "12.3 % on x and y and 7.6 % on yaw, so it breaks the 5 % bound the tuning enforced."
 )
 """How the driver of :data:`SCENARIO_TUNED` was tuned, markdown (for docs/results.md)."""
 

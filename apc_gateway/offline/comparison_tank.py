@@ -12,12 +12,16 @@ Controllers (all see the same plant, limits ``[0, 10] V`` and rate 1 V/s):
 ``mimo-apc-adaptive``
     :class:`~apc_gateway.control.MimoApc`, ``n = m = 2``, ``offset="delta"``, first-order
     driver ``tau = 3 s``, adaptation on with the shipped settings (forgetting 1, ``p0 = 1``,
-    reset threshold 0.15 V, dead zone 0.004 V). The prior is fitted by
+    reset threshold 0.15 V, dead zone 0.004 V, the noise gates at their defaults), every
+    other setting at its default (noise filter 1.5 T of order 4, saturation-aware law, equal
+    priorities, no constraint-aware driver). The prior is fitted by
     ``fit_arx(..., incremental=True)`` to a PRBS test (+-0.4 V on both pumps, independent
     sequences, minimum hold 5 s) on the plant at the start conditions. Horizon ``Np = 4``
     unless the nominal closed loop of the prior at ``Np = 4`` is unstable; then the
     smallest stable horizon of :func:`~apc_gateway.control.horizon.choose_stable_horizon`
     (margin 0.02) is used and reported.
+``mimo-apc-paper-law``
+    The same, with the paper's predictor (``noise_filter_s=0``: no observer polynomial).
 ``siso-apc``
     :func:`~apc_gateway.baselines.decentralized_siso_apc` on the diagonal of the same prior,
     same horizon, driver, limits and adaptation.
@@ -52,7 +56,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -97,7 +101,11 @@ __all__ = [
     "short_scenarios",
 ]
 
-CONTROLLERS = ("mimo-apc-adaptive", "pi", "siso-apc", "mpc-oracle")
+CONTROLLERS = ("mimo-apc-adaptive", "mimo-apc-paper-law", "pi", "siso-apc", "mpc-oracle")
+APC_CONTROLLERS = ("mimo-apc-adaptive", "mimo-apc-paper-law")
+"""The MIMO-APC rows: the defaults, and the same controller with the paper's predictor
+(``noise_filter_s = 0``: no observer polynomial), to show what the noise filter costs and
+buys on each scenario."""
 SAMPLE_TIME = 1.0
 TAU = 3.0
 DEFAULT_HORIZON = 4
@@ -122,7 +130,11 @@ class Event:
 
 @dataclass(frozen=True)
 class Scenario:
-    """A parameter set, start flow ratios, duration (s) and events."""
+    """A parameter set, start flow ratios, duration (s), events and level-sensor noise (V).
+
+    With noise the controllers see the noisy measurements and the indices are computed on
+    the true levels ``kc (h1, h2)`` (the control, not the sensor, is judged).
+    """
 
     name: str
     params: str
@@ -131,6 +143,8 @@ class Scenario:
     events: tuple[Event, ...]
     minimum_phase: bool
     prbs_duration: float = 1500.0
+    noise_std: float = 0.0
+    seed: int = 1
 
     def plant_params(self) -> QuadTankParams:
         """The parameter set with the scenario's start flow ratios."""
@@ -219,7 +233,10 @@ def _start(params: str, gamma: tuple[float, float]) -> tuple[np.ndarray, float]:
 
 
 def full_scenarios() -> list[Scenario]:
-    """The full runs: minimum phase on the paper's set and P-, non-minimum phase on P+."""
+    """The full runs: minimum phase (paper's set, P-) and non-minimum phase (P+, paper's).
+
+    The paper's non-minimum-phase run also with 2 mV level-sensor noise.
+    """
     out = []
     for name, params in (("min-phase-paper", "paper"), ("min-phase-johansson", "johansson-minus")):
         y0, T1 = _start(params, (0.7, 0.6))
@@ -245,6 +262,10 @@ def full_scenarios() -> list[Scenario]:
     for name, params in (("nmp-johansson-plus", "johansson-plus"), ("nmp-paper", "paper")):
         y0, T1 = _start(params, (0.5, 0.3))
         out.append(_nmp_scenario(name, params, T1, y0))
+    # The same non-minimum-phase run with the demo's 2 mV level-sensor noise: the long
+    # stabilising horizon's law is very sensitive to noise (the noise filter's case).
+    nmp = out[-1]
+    out.append(replace(nmp, name="nmp-paper-2mV", noise_std=0.002, seed=1))
     return out
 
 
@@ -407,21 +428,24 @@ def run_scenario(
     for ``"mimo-apc-adaptive"`` (e.g. the noise filter of the trade-off curve).
     """
     params = sc.plant_params()
-    plant = QuadTankModel(params)
+    plant = QuadTankModel(params, noise_std=sc.noise_std, seed=sc.seed)
     v0 = np.asarray(params.v_nominal, dtype=float)
     y = plant.outputs()
     y0 = y.copy()
     sp, valves = _schedule(sc, y0)
     N = sp.shape[0]
-    if controller in ("mimo-apc-adaptive", "siso-apc"):
+    if controller in (*APC_CONTROLLERS, "siso-apc"):
         if prior is None:
             prior = fit_prior(params, sc.prbs_duration)
         if horizon is None:
             horizon = select_horizon(prior)[0]
     limits = ActuatorLimits(U_MIN, U_MAX, RATE_MAX, size=2)
     T1 = float(time_constants(params, equilibrium(params, v0))[0])
-    if controller == "mimo-apc-adaptive":
+    if controller in APC_CONTROLLERS:
         assert prior is not None and horizon is not None
+        opts = dict(apc_options or {})
+        if controller == "mimo-apc-paper-law":
+            opts["noise_filter_s"] = 0.0
         ctrl: Any = MimoApc(
             prior,
             horizon=horizon,
@@ -432,7 +456,7 @@ def run_scenario(
             offset="delta",
             y0=y0,
             u0=v0,
-            **(apc_options or {}),
+            **opts,
         )
     elif controller == "siso-apc":
         assert prior is not None and horizon is not None
@@ -459,7 +483,7 @@ def run_scenario(
         raise ValueError(f"unknown controller {controller!r}")
     ys = np.empty((N, 2))
     us = np.empty((N, 2))
-    adaptive = controller in ("mimo-apc-adaptive", "siso-apc")
+    adaptive = controller in (*APC_CONTROLLERS, "siso-apc")
     es = np.zeros((N, 2))
     resets_seen = 0
     reset_times: list[float] = []
@@ -468,7 +492,7 @@ def run_scenario(
     for k in range(N):
         if k in valve_at:
             plant.set_flow_ratios(*valve_at[k])
-        ys[k] = y
+        ys[k] = params.kc * plant.levels[:2] if sc.noise_std > 0 else y
         # the oracle MPC measures the four levels, the others the two outputs
         u = ctrl.step(plant.levels if controller == "mpc-oracle" else y, sp[k])
         us[k] = u

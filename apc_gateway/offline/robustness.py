@@ -463,6 +463,7 @@ def run_case(
     horizon: int | None = None,
     adaptation: AdaptationSettings | None = None,
     sensor_fault: bool = False,
+    apc_options: dict[str, Any] | None = None,
 ) -> DrawResult:
     """Run one draw with one controller setting.
 
@@ -480,6 +481,9 @@ def run_case(
     sensor_fault : bool
         Add the y1 transmitter fault of :data:`SENSOR_FAULT` (the controller sees it; the
         judged outputs are the true levels).
+    apc_options : dict, optional
+        Extra keyword arguments of :class:`~apc_gateway.control.MimoApc` (e.g.
+        ``{"noise_filter_s": 0.0}``: the paper's predictor).
 
     Returns
     -------
@@ -515,6 +519,7 @@ def run_case(
         offset="delta",
         y0=y0,
         u0=np.clip(v0, U_MIN, U_MAX),
+        **(apc_options or {}),
     )
     us, hs = np.empty((N, 2)), np.empty((N, 4))
     es = np.full((N, 2), np.nan)
@@ -557,6 +562,7 @@ def run_robustness(
     details: list[DrawResult] | None = None,
     threshold_sigmas: float | None = None,
     sensor_fault: bool = False,
+    apc_options: dict[str, Any] | None = None,
 ) -> list[dict[str, Any]]:
     """The sweep: one row per supervision setting in ``samples`` (on, off by default).
 
@@ -575,6 +581,9 @@ def run_robustness(
         sweep uses the default).
     sensor_fault : bool
         The variant with the y1 transmitter fault of :data:`SENSOR_FAULT` in every draw.
+    apc_options : dict, optional
+        Extra :class:`~apc_gateway.control.MimoApc` arguments for every draw; the row's
+        ``"noise_filter_s"`` says which predictor ran (``None``: the default).
 
     Returns
     -------
@@ -598,7 +607,12 @@ def run_robustness(
     horizon = select_horizon(prior)[0]
     settings = SUPERVISION
     if threshold_sigmas is not None:
-        settings = replace(ADAPTATION, reset_threshold=reset_threshold(prior, threshold_sigmas))
+        # the asked-for threshold, not raised to reset_sigma noise deviations
+        settings = replace(
+            ADAPTATION,
+            reset_threshold=reset_threshold(prior, threshold_sigmas),
+            reset_sigma=0.0,
+        )
     k_valve = round(VALVE_TIME / SAMPLE_TIME)
     k_next = min((k for k in _event_samples() if k > k_valve), default=None)
     out = []
@@ -612,6 +626,7 @@ def run_robustness(
                 horizon=horizon,
                 adaptation=settings,
                 sensor_fault=sensor_fault,
+                apc_options=apc_options,
             )
             for c in cases
         ]
@@ -650,6 +665,7 @@ def run_robustness(
                 "fault_clear_overshoot_max": float(max(clear)) if clear else None,
                 "rejected_draws": rejected,
                 "sensor_fault": sensor_fault,
+                "noise_filter_s": (apc_options or {}).get("noise_filter_s"),
                 "runtime_s": runtime,
             }
         )

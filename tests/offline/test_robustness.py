@@ -126,16 +126,22 @@ def test_threshold_rule_matches_the_noise_it_is_built_on() -> None:
 @pytest.mark.parametrize("supervision", [True, False])
 def test_nominal_draw_succeeds_and_sees_the_valve(supervision: bool) -> None:
     res = run_case(NOMINAL, supervision=supervision)
-    assert res.success, res.reason
-    assert res.worst_error < 0.03
-    assert np.abs(res.y[-1] - res.ysp[-1]).max() < 0.02
+    paper = run_case(NOMINAL, supervision=supervision, apc_options={"noise_filter_s": 0.0})
+    for r in (res, paper):
+        assert r.success, r.reason
+        assert r.worst_error < 0.03
+        assert np.abs(r.y[-1] - r.ysp[-1]).max() < 0.02
+        assert r.u[365, 0] - r.u[245, 0] > 0.3  # v1 settles elsewhere after the valve
+        # without noise the valve's one-step error stays below the 4-sigma threshold
+        assert np.nanmax(np.abs(r.errors[250:260])) < min(SUPERVISION.reset_threshold)
+        assert r.resets == 0
     assert not np.allclose(res.ysp[0], res.ysp[200])
-    # the valve change happened: y1 is knocked off by a few 10 mV, v1 settles elsewhere
-    assert 0.02 < np.abs(res.y[250:270, 0] - res.ysp[250:270, 0]).max() < TOLERANCE
-    assert res.u[365, 0] - res.u[245, 0] > 0.3
-    # finding: without noise the valve's one-step error stays below the 4-sigma threshold
-    assert np.nanmax(np.abs(res.errors[250:260])) < min(SUPERVISION.reset_threshold)
-    assert res.resets == 0
+    # the valve change knocks y1 off: by 0.041 V with the paper's predictor, by 0.142 V
+    # with the default noise filter (it rejects the load change a few seconds later)
+    dev = np.abs(res.y[250:270, 0] - res.ysp[250:270, 0]).max()
+    dev_paper = np.abs(paper.y[250:270, 0] - paper.ysp[250:270, 0]).max()
+    assert 0.02 < dev_paper < TOLERANCE
+    assert dev_paper < dev < 0.2
 
 
 def test_reset_fires_at_the_valve_change_below_its_error_only_with_supervision() -> None:
@@ -151,8 +157,8 @@ def test_reset_fires_at_the_valve_change_below_its_error_only_with_supervision()
 
 
 def test_low_threshold_sub_sweep_resets_and_still_tracks() -> None:
-    # sensitivity: 2 sigma (0.048 V) fires in about half the draws (measured 130 resets in
-    # 56 of 100), mostly right after events; tracking is unaffected
+    # sensitivity: 2 sigma (0.048 V) fires in some draws (measured 7 resets in 4 of 10),
+    # mostly right after events; tracking is unaffected
     (row,) = run_robustness(10, seed=0, samples=(True,), threshold_sigmas=2.0)
     assert row["reset_threshold"] == pytest.approx([0.048, 0.0478], abs=1e-4)
     assert row["covariance_resets"] >= 3 and row["draws_with_reset"] >= 2
@@ -212,16 +218,19 @@ def test_description_states_the_settings() -> None:
         assert text in DESCRIPTION_MD, text
 
 
-def test_sensor_fault_sub_sweep_shows_what_supervision_is_for() -> None:
-    """Measured on 12 draws, on / off: fault-clearing overshoot median 2.6 / 9.0 % of the
-    offset (max 3.7 / 14.3); largest step overshoot max 2.6 / 4.9 %."""
-    on, off = run_robustness(12, 0, sensor_fault=True)
+@pytest.mark.parametrize(
+    ("apc_options", "clear_max"), [(None, 35.0), ({"noise_filter_s": 0.0}, 8.0)]
+)
+def test_sensor_fault_sub_sweep_shows_what_supervision_is_for(apc_options, clear_max) -> None:
+    """Measured on 12 draws, supervision on / off, largest step overshoot 6.6 / 42.6 %
+    (default predictor) and 5.3 / 48.2 % (paper's); fault-clearing overshoot max 29.8 %
+    with the default noise filter (its output-disturbance overshoot), 6.9 % without."""
+    on, off = run_robustness(12, 0, sensor_fault=True, apc_options=apc_options)
     assert on["sensor_fault"] and off["sensor_fault"]
-    assert on["success_share"] == off["success_share"] == 1.0
+    assert on["success_share"] == 1.0 and off["success_share"] >= 0.9  # 11 of 12 (paper's)
     assert on["covariance_resets"] >= 24 and off["covariance_resets"] == 0  # both edges
-    assert on["fault_clear_overshoot_max"] < 6.0
-    assert off["fault_clear_overshoot_median"] > 6.0
-    assert on["overshoot_max"] < 4.0 and off["overshoot_max"] > on["overshoot_max"]
+    assert on["fault_clear_overshoot_max"] < clear_max
+    assert on["overshoot_max"] < 8.0 and off["overshoot_max"] > 4.0 * on["overshoot_max"]
 
 
 def test_step_overshoot_is_judged_per_step_window() -> None:

@@ -1,0 +1,188 @@
+"""Which samples the estimator may learn from: the information gate of the adaptation.
+
+Least squares fitted on closed-loop data that carry nothing but sensor noise drifts: the
+regressors are noisy, the input is a function of the same noise, and with no excitation
+the estimate converges to whatever the noise correlations say (on the paper's tank B_1
+grew from 0.112 to 0.41 in 6000 s of 5 mV noise). Adaptive control has long gated its
+updates on information for this reason: Astrom and Wittenmark's conditional updating
+(*Adaptive Control*, 2nd ed., 1995, sec. 11.4), the supervision of Hagglund and Astrom
+(2000, *Supervision of adaptive control algorithms*, Automatica 36(8), 1171-1180), and
+the relative dead zones of robust adaptive control (Egardt 1979; Peterson and Narendra
+1982, IEEE TAC 27(6), 1161-1168), which stop adaptation when the error is no larger than
+what the disturbance can explain.
+
+:class:`AdaptationGate` lets a sample be fitted only when both hold:
+
+*Excitation* (``excitation_sigma``)
+    The outputs moved beyond noise over the regressor's window:
+    ``mean_j ((y_j(k) - y_j(k-na)) / sigma_j)^2 >= 2 excitation_sigma^2``, ``sigma_j``
+    the online noise estimate (:class:`~apc_gateway.control.noise.NoiseEstimator`). A
+    change over the window grows with real motion but not with white noise (its noise
+    is ``sqrt(2) sigma`` however long the window), so steps and load changes open the
+    gate and quiet operation does not.
+*Model error beyond noise* (``dead_zone_sigma``)
+    The a-priori prediction error averaged over the last ``window`` samples exceeds
+    ``dead_zone_sigma`` standard deviations of the average that the measurement noise
+    alone produces (computed from the current model and the noise estimate, see
+    :func:`averaged_error_std`). A model that is wrong makes correlated errors, which
+    the average keeps; noise makes uncorrelated (in the increments form even
+    anti-correlated) errors, which it removes. This is the dead zone, expressed relative
+    to the noise of the quantity it gates.
+
+The covariance-reset supervision is not gated (a plant change must still reset the
+covariance), but its threshold is at least ``reset_sigma`` standard deviations of the
+one-step error's noise (:func:`~apc_gateway.control.noise.prediction_error_std`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ._checks import broadcast_vector, positive_int
+from .mrls import AdaptationSettings
+from .noise import NoiseEstimator, prediction_error_std
+
+__all__ = ["AdaptationGate", "GateDecision", "averaged_error_std"]
+
+
+def averaged_error_std(A: np.ndarray, noise_std: np.ndarray, window: int) -> np.ndarray:
+    """Std of the ``window``-sample mean of the prediction error that white noise causes.
+
+    Parameters
+    ----------
+    A : ndarray, shape (n, r, r)
+        Autoregressive matrices of the absolute prediction model.
+    noise_std : ndarray, shape (r,)
+        Noise standard deviation of each output.
+    window : int
+        Samples averaged.
+
+    Returns
+    -------
+    ndarray, shape (r,)
+        ``e = (I - sum A_l q^-l) v``; the mean over ``window`` samples is
+        ``(1 / window) sum_m D_m v(k - m)`` with ``D_m`` the sum of the ``C_l`` with
+        ``m - window < l <= m``; its variance ``sum_m sum_j D_m[i, j]^2 sigma_j^2 /
+        window^2``.
+    """
+    n, r = A.shape[0], A.shape[1]
+    C = np.concatenate([np.eye(r)[None], -A], axis=0)  # C_0 .. C_n
+    csum = np.concatenate([np.zeros((1, r, r)), np.cumsum(C, axis=0)], axis=0)
+    m = np.arange(n + window)
+    hi = np.minimum(m, n) + 1
+    lo = np.clip(m - window + 1, 0, n + 1)
+    D = csum[hi] - csum[lo]
+    var = np.einsum("mij,j->i", D * D, np.asarray(noise_std, dtype=float) ** 2)
+    return np.sqrt(var) / window
+
+
+@dataclass(frozen=True)
+class GateDecision:
+    """What the gate decided at one sample.
+
+    Attributes
+    ----------
+    fit : bool
+        Whether the estimator fits the sample.
+    excited : bool
+        The excitation test passed.
+    model_error : bool
+        The averaged prediction error exceeded its noise band.
+    reset_threshold : ndarray, shape (r,), or None
+        The covariance-reset threshold of this sample (output units).
+    """
+
+    fit: bool
+    excited: bool
+    model_error: bool
+    reset_threshold: np.ndarray | None
+
+
+class AdaptationGate:
+    """The information gate of :class:`~apc_gateway.control.MimoApc`'s estimator.
+
+    Parameters
+    ----------
+    r : int
+        Number of outputs.
+    settings : AdaptationSettings
+        ``excitation_sigma``, ``dead_zone_sigma``, ``error_window``, ``reset_sigma`` and
+        ``reset_threshold`` are used.
+    noise : NoiseEstimator
+        The online noise estimate (updated by the controller).
+
+    Attributes
+    ----------
+    error_mean : ndarray, shape (r,)
+        The averaged a-priori prediction error (output units).
+    error_band : ndarray, shape (r,)
+        ``dead_zone_sigma`` times its noise standard deviation (the dead zone).
+    """
+
+    def __init__(self, r: int, settings: AdaptationSettings, noise: NoiseEstimator) -> None:
+        self.r = positive_int(r, "r")
+        self.settings = settings
+        self.noise = noise
+        self.window = positive_int(settings.error_window, "error_window")
+        self._errors = np.zeros((self.window, self.r))
+        self._filled = 0
+        self._next = 0
+        self.error_mean = np.zeros(self.r)
+        self.error_band = np.zeros(self.r)
+        self._reset_base = (
+            None
+            if settings.reset_threshold is None
+            else broadcast_vector(settings.reset_threshold, self.r, "reset_threshold")
+        )
+
+    @property
+    def active(self) -> bool:
+        """Whether any gate is configured."""
+        st = self.settings
+        return st.excitation_sigma > 0 or st.dead_zone_sigma > 0
+
+    def restart(self) -> None:
+        """Forget the error history (after a gap in the data)."""
+        self._filled = 0
+        self._next = 0
+
+    def decide(self, e: np.ndarray, A: np.ndarray, y_change: np.ndarray) -> GateDecision:
+        """Decide for one sample.
+
+        Parameters
+        ----------
+        e : ndarray, shape (r,)
+            The a-priori prediction error ``y(k) - y^(k|k-1)``.
+        A : ndarray, shape (n, r, r)
+            Autoregressive matrices of the absolute prediction model.
+        y_change : ndarray, shape (r,)
+            ``y(k) - y(k-n)`` over the regressor's window.
+        """
+        st = self.settings
+        sd = self.noise.std
+        self._errors[self._next] = e
+        self._next = (self._next + 1) % self.window
+        self._filled = min(self._filled + 1, self.window)
+        self.error_mean = self._errors[: self._filled].mean(axis=0)
+        thr = None
+        if self._reset_base is not None:
+            thr = self._reset_base
+            if st.reset_sigma > 0:
+                thr = np.maximum(thr, st.reset_sigma * prediction_error_std(A, sd))
+        if not self.active:
+            return GateDecision(True, True, True, thr)
+        if not self.noise.ready:  # the gates need the noise level
+            return GateDecision(False, False, False, thr)
+        quiet = not (sd > 0).all()  # no noise on some output: every change is information
+        excited = True
+        if st.excitation_sigma > 0 and not quiet:
+            z = y_change / sd
+            excited = bool(np.mean(z * z) >= 2.0 * st.excitation_sigma**2)
+        model_error = True
+        if st.dead_zone_sigma > 0:
+            self.error_band = st.dead_zone_sigma * averaged_error_std(A, sd, self.window)
+            full = self._filled == self.window
+            model_error = full and bool((np.abs(self.error_mean) > self.error_band).any())
+        return GateDecision(excited and model_error, excited, model_error, thr)
