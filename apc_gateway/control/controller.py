@@ -526,17 +526,15 @@ class MimoApc(ControllerStateMixin):
         x, r, dA = self._x, self.r, self._dA
         est = self._mrls
         self.noise.update(yk)
-        fit, thr = True, None
+        fit, confirm, thr = True, False, None
         if self._gate is not None:
             e = yk - self._M @ x  # the a-priori error the estimator will compute
             A = self._M[:, :dA].reshape(r, self._na, r).transpose(1, 0, 2)
             decision = self._gate.decide(e, A, yk - x[dA - r : dA])
             fit, thr = decision.fit, decision.reset_threshold
-        if self.offset == "delta":
-            # psi_delta = T_expand x by construction of the expansion matrix
-            est.update(self._expand @ x, yk - x[:r], adapt=adapt, fit=fit, reset_threshold=thr)
-        else:
-            est.update(x, yk, adapt=adapt, fit=fit, reset_threshold=thr)
+            confirm = decision.excited
+        psi, target = (self._expand @ x, yk - x[:r]) if self.offset == "delta" else (x, yk)
+        est.update(psi, target, adapt=adapt, fit=fit, confirm=confirm, reset_threshold=thr)
         if est.updated:
             self._refresh_model()
         self._sample += 1

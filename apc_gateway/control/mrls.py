@@ -266,6 +266,7 @@ class Mrls:
         *,
         adapt: bool = True,
         fit: bool = True,
+        confirm: bool = False,
         dead_zone: np.ndarray | None = None,
         reset_threshold: np.ndarray | None = None,
     ) -> np.ndarray:
@@ -283,6 +284,15 @@ class Mrls:
         fit : bool
             ``False`` runs the supervision (the covariance reset) but fits nothing: the
             sample carries no information (the controller's gate).
+        confirm : bool
+            The sample is informative (the controller's excitation test): when it is not
+            fitted (``fit=False``, or every error inside the dead zone) the model explains
+            it to within noise, so only the covariance is updated (eq. 38 without 37: the
+            estimate keeps its value, the confidence in it grows). Without this a model
+            that stays right keeps the covariance of its prior, and the first few samples
+            that are fitted (a plant change) move it as if nothing had been seen before
+            (measured on the non-minimum-phase paper tank with 2 mV noise: three fitted
+            samples after the valve change lost the levels).
         dead_zone : ndarray, shape (r,), optional
             Dead zone of this sample (output units), e.g. relative to the estimated
             noise; the settings' ``dead_zone`` by default.
@@ -316,16 +326,18 @@ class Mrls:
                 self.reset_covariance("prediction_error", ratio)
                 self._no_fit_until = self.samples + self._skip
                 return e
-        if not fit:
+        if not fit and not confirm:
             return e
         dz = self._dead_zone if dead_zone is None else dead_zone
-        e_fit = e
-        if dead_zone is not None or self._use_dead_zone:
+        e_fit = e if fit else np.zeros_like(e)
+        if fit and (dead_zone is not None or self._use_dead_zone):
             # the dead-zone function of robust adaptive control: only the part of the
             # error beyond the zone is fitted, nothing when every output is inside it
             excess = np.abs(e) - dz
             if (excess <= 0.0).all():
-                return e
+                if not confirm:
+                    return e
+                fit = False  # inside the zone: the sample confirms the model
             e_fit = np.copysign(np.maximum(excess, 0.0), e)
         Q, sigma = self._Q, self._sigma
         q = _dsymv(1.0, Q, psi)  # Q psi
@@ -335,12 +347,13 @@ class Mrls:
             self.reset_covariance("numerical", quad if math.isfinite(quad) else 0.0)
             return e
         alpha = sigma / denom  # L = alpha q
-        _dger(alpha, q, e_fit, a=self.theta, overwrite_a=1)  # (37)
+        if fit:
+            _dger(alpha, q, e_fit, a=self.theta, overwrite_a=1)  # (37)
         _dsyr(-alpha, q, a=Q, overwrite_a=1)  # (38) without 1/gamma
         self._trace_q -= alpha * _ddot(q, q)
         sigma *= self._inv_gamma
-        self.updates += 1
-        self.updated = True
+        self.updates += int(fit)
+        self.updated = fit
         if self.updates % _CHECK_EVERY == 0:
             sigma = self._check(sigma)
         trace = sigma * self._trace_q

@@ -270,14 +270,20 @@ def full_scenarios() -> list[Scenario]:
 
 
 def short_scenarios() -> list[Scenario]:
-    """Short versions for the tests: the paper's (fast) tank only, shorter PRBS."""
+    """Short versions for the tests: the paper's (fast) tank only, shorter PRBS (the
+    non-minimum-phase run also with 2 mV noise).
+    """
     y0, T1 = _start("paper", (0.7, 0.6))
     mp = _mp_scenario("min-phase-paper", "paper", T1, y0)
     y0n, T1n = _start("paper", (0.5, 0.3))
     nmp = _nmp_scenario("nmp-paper", "paper", T1n, y0n)
+    nmp_short = Scenario(nmp.name, nmp.params, nmp.gamma, nmp.duration, nmp.events, False, 800.0)
     return [
         Scenario(mp.name, mp.params, mp.gamma, mp.duration, mp.events, True, 800.0),
-        Scenario(nmp.name, nmp.params, nmp.gamma, nmp.duration, nmp.events, False, 800.0),
+        nmp_short,
+        # the full prior: the noisy non-minimum-phase run depends on it (measured with the
+        # 800 s PRBS prior: the default loses the levels too)
+        replace(nmp, name="nmp-paper-2mV", noise_std=0.002, seed=1),
     ]
 
 

@@ -46,6 +46,7 @@ from .comparison_drone import SCENARIO as DRONE_SCENARIO
 from .comparison_drone import SCENARIO_TUNED as DRONE_TUNED_SCENARIO
 from .comparison_tank import Scenario as TankScenario
 from .comparison_tank import full_scenarios, oscillation_band, run_comparison
+from .field_report import render_field_section
 from .robustness import DESCRIPTION_MD as ROBUSTNESS_MD
 from .robustness import run_robustness
 
@@ -133,6 +134,21 @@ TANK_SCENARIOS: dict[str, TankScenario] = {sc.name: sc for sc in full_scenarios(
 for _sc in TANK_SCENARIOS.values():
     register_scenario(_sc.name, _tank_runner(_sc))
 
+FIELD_SCENARIO = "field-behaviour"
+"""The field measurements of :mod:`.field` (no rows: a ``"field"`` object in the JSON)."""
+
+
+def _field_runner(seed: int, traces: Traces | None, details: dict[str, Any] | None) -> list[Row]:
+    from .field import run_field  # the lab's slowest imports only when asked for
+
+    del seed, traces
+    if details is not None:
+        details.update(run_field())
+    return []
+
+
+register_scenario(FIELD_SCENARIO, _field_runner)
+
 _FIELDS = (
     "scenario",
     "controller",
@@ -170,7 +186,7 @@ def run_quality(
     robustness_draws: int | None = None,
     traces: dict[str, Traces] | None = None,
     details: dict[str, dict[str, Any]] | None = None,
-) -> dict[str, list[dict[str, Any]]]:
+) -> dict[str, Any]:
     """Run the benchmark.
 
     Parameters
@@ -195,8 +211,9 @@ def run_quality(
     Returns
     -------
     dict
-        ``{"rows": [...], "robustness": [...]}`` (module documentation); floats are plain
-        Python floats.
+        ``{"rows": [...], "robustness": [...]}`` (module documentation), plus ``"field"``
+        (:func:`~apc_gateway.offline.field.run_field`) when ``"field-behaviour"`` ran;
+        floats are plain Python floats.
 
     Raises
     ------
@@ -208,23 +225,28 @@ def run_quality(
     if unknown:
         raise KeyError(f"unknown quality scenario(s) {unknown}; known: {list(SCENARIOS)}")
     rows: list[dict[str, Any]] = []
+    field: dict[str, Any] = {}
     for name in names:
         runs: Traces | None = None if traces is None else traces.setdefault(name, {})
         info = None if details is None else details.setdefault(name, {})
+        if name == FIELD_SCENARIO:
+            info = field if info is None else info
         for row in SCENARIOS[name](seed, runs, info):
             d = row.as_dict()
             rows.append({k: (float(d[k]) if k not in _FIELDS[:3] else d[k]) for k in _FIELDS})
     if robustness_draws is None:
         robustness_draws = ROBUSTNESS_DRAWS if scenarios is None else 0
-    robustness = (
-        [
-            *run_robustness(robustness_draws, seed),
-            *run_robustness(robustness_draws, seed, sensor_fault=True),
-        ]
-        if robustness_draws > 0
-        else []
-    )
-    return {"rows": rows, "robustness": robustness}
+    robustness: list[dict[str, Any]] = []
+    if robustness_draws > 0:
+        for opts in (None, {"noise_filter_s": 0.0}):  # the default, and the paper's predictor
+            robustness += run_robustness(robustness_draws, seed, apc_options=opts)
+            robustness += run_robustness(
+                robustness_draws, seed, sensor_fault=True, apc_options=opts
+            )
+    out: dict[str, Any] = {"rows": rows, "robustness": robustness}
+    if FIELD_SCENARIO in names:
+        out["field"] = details[FIELD_SCENARIO] if details is not None else field
+    return out
 
 
 def _rows_of(result: Mapping[str, Sequence[Mapping[str, Any]]]) -> list[Row]:
@@ -236,7 +258,7 @@ def _fmt(v: float, digits: int = 4) -> str:
 
 
 def render_results_md(
-    result: Mapping[str, Sequence[Mapping[str, Any]]],
+    result: Mapping[str, Any],
     details: Mapping[str, Mapping[str, Any]] | None = None,
 ) -> str:
     """Render a :func:`run_quality` result as the markdown of ``docs/results.md``.
@@ -254,6 +276,9 @@ def render_results_md(
         "",
     ]
     scenarios = list(dict.fromkeys(r.scenario for r in rows))
+    field = result.get("field") or (details or {}).get(FIELD_SCENARIO)
+    if field:
+        lines += render_field_section(field)  # type: ignore[arg-type]
     if DRONE_SCENARIO in scenarios:
         lines += _drone_section([r for r in rows if r.scenario == DRONE_SCENARIO])
     if DRONE_TUNED_SCENARIO in scenarios:
@@ -457,16 +482,25 @@ def _tank_section(
         "## Quadruple tank",
         "",
         "Plant: the nonlinear `QuadTankModel` (Johansson 2000, the paper's eqs. (48)-(51)) "
-        "at T = 1 s, noise-free, starting at rest at the equilibrium of the set's nominal "
+        "at T = 1 s, noise-free unless the scenario says otherwise (then the controllers see "
+        "the noisy levels and the indices are on the true ones), starting at rest at the "
+        "equilibrium of the set's nominal "
         "pump voltages; pumps limited to [0, 10] V and 1 V/s for every controller. "
         "Scenarios and controllers as documented in `apc_gateway.offline.comparison_tank` "
         "(`full_scenarios`): setpoint steps on both levels, a valve change and a step "
         "back. Controllers: `mimo-apc-adaptive` (prior fitted to a PRBS test on the "
-        "plant, Np = 4 unless its nominal loop is unstable, then the automatic horizon), "
+        "plant, Np = 4 unless its nominal loop is unstable, then the automatic horizon; "
+        "every other setting at its default: noise filter 1.5 T of order 4, noise-gated "
+        "adaptation, saturation-aware law), `mimo-apc-paper-law` (the same with the "
+        "paper's predictor, `noise_filter_s = 0`), "
         "`siso-apc` (the same algorithm with r = s = 1 on the diagonal of the same prior: "
-        "same horizon, driver tau = 3 s, limits and adaptation), `pi` (Johansson's P- PI, "
-        "K = 3.0 / 2.7, Ti = 30 / 40 s, rescaled by the ratio of the diagonal static gains "
-        "and time constants for the other sets; back-calculation anti-windup), "
+        "same horizon, driver tau = 3 s, limits, adaptation and defaults), `pi` (Johansson's "
+        "P- PI, K = 3.0 / 2.7, Ti = 30 / 40 s, rescaled by the ratio of the diagonal static "
+        "gains and time constants for the other sets; back-calculation anti-windup fed with "
+        "the rate-limited, clipped output: the actuator's 1 V/s is inside the PI. Fed with "
+        "the unlimited value, as before, its overshoot on `min-phase-paper` was 22.8 %; with "
+        "the rate-limited value it is 19.1 %, and without any rate limit 21.2 %: the rest is "
+        "the PI's own tuning, not windup), "
         "`mpc-oracle` (condensed MPC on the true linearisation at the start operating "
         "point, four levels measured, Q = 1 / V^2, R = 0.1 / V^2 on moves, horizon "
         "ceil(6 T1 / T) samples because shorter ones kept a steady offset on the "
@@ -508,7 +542,14 @@ def _tank_section(
         settle = {
             (d["controller"], d["output"]): d["settling_time_s"] for d in info.get("settling", [])
         }
-        out += _tank_table(sc_rows, settle)
+        final = {d["controller"]: d["final_error_V"] for d in info.get("oscillation", [])}
+        if sc.noise_std > 0:
+            out += [
+                f"Level-sensor noise {1000 * sc.noise_std:g} mV (seed {sc.seed}); indices on "
+                "the true levels.",
+                "",
+            ]
+        out += _tank_table(sc_rows, settle, final)
         out += _tank_targets(sc, sc_rows, info)
     return out
 
@@ -524,16 +565,35 @@ def _event_text(e: Any) -> str:
     return f"{', '.join(parts)} at {e.t:g} s"
 
 
-def _tank_table(rows: list[Row], settle: Mapping[tuple[str, str], float]) -> list[str]:
+UNSTABLE_V = 0.5
+"""A controller whose mean |e| over the last 10 % of the run exceeds this (V) has lost
+the levels: the table says "unstable" instead of scoring it."""
+
+
+def _tracking(final: float | None) -> str:
+    if final is None:
+        return "-"
+    if not math.isfinite(final) or final > UNSTABLE_V:
+        return f"no: unstable (end error {_fmt(final, 2)} V)"
+    return "yes" if final < 0.05 else f"slowly (end error {final:.3f} V)"
+
+
+def _tank_table(
+    rows: list[Row],
+    settle: Mapping[tuple[str, str], float],
+    final: Mapping[str, float] | None = None,
+) -> list[str]:
+    final = final or {}
     out = [
-        "| controller | output | ISE | IAE | ITAE | overshoot % | settling time s | "
-        "steady-state error |",
-        "|---|---|---|---|---|---|---|---|",
+        "| controller | output | tracks at the end | ISE | IAE | ITAE | overshoot % | "
+        "settling time s | steady-state error |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         st = settle.get((r.controller, r.output))
         out.append(
-            f"| {r.controller} | {r.output} | {_fmt(r.ise)} | {_fmt(r.iae)} | "
+            f"| {r.controller} | {r.output} | {_tracking(final.get(r.controller))} | "
+            f"{_fmt(r.ise)} | {_fmt(r.iae)} | "
             f"{_fmt(r.itae, 3)} | {_fmt(r.overshoot_pct, 2)} | "
             f"{'-' if st is None else _fmt(st, 0)} | {r.steady_state_error:.2e} |"
         )
@@ -548,11 +608,32 @@ def _tank_targets(sc: TankScenario, rows: list[Row], info: Mapping[str, Any]) ->
     apc = [r for r in rows if r.controller == "mimo-apc-adaptive"]
     siso = [r for r in rows if r.controller == "siso-apc"]
     out = []
+    osc = {d["controller"]: d for d in info.get("oscillation", [])}
+    lost = [
+        c
+        for c in ("siso-apc", "pi", "mimo-apc-paper-law", "mimo-apc-adaptive")
+        if c in osc and not (osc[c]["final_error_V"] <= UNSTABLE_V)
+    ]
     if apc and siso:
         a, b = sum(r.ise for r in apc), sum(r.ise for r in siso)
+        if "siso-apc" in lost:
+            out.append(
+                f"- Coupling: the decentralised SISO-APC pair is unstable here (it loses the "
+                f"levels: error {_fmt(osc['siso-apc']['final_error_V'], 2)} V over the last "
+                f"10 % of the run), so its ISE ({b:.4g}) is not a comparison: the MIMO-APC "
+                f"({a:.4g}) "
+                + ("is unstable too." if "mimo-apc-adaptive" in lost else "keeps the levels.")
+            )
+        else:
+            out.append(
+                f"- Coupling: MIMO-APC total ISE {a:.4f} against the decentralised SISO-APC's "
+                f"{b:.4f} ({100 * (a - b) / b:+.1f} %; target: below: {_verdict(a < b)})."
+            )
+    if "pi" in lost:
         out.append(
-            f"- Coupling: MIMO-APC total ISE {a:.4f} against the decentralised SISO-APC's "
-            f"{b:.4f} ({100 * (a - b) / b:+.1f} %; target: below: {_verdict(a < b)})."
+            "- The PI (Johansson's, tuned for the minimum-phase P- set and rescaled) is "
+            f"unstable here: error {_fmt(osc['pi']['final_error_V'], 2)} V over the last 10 % "
+            "of the run."
         )
     if apc and sc.minimum_phase:
         ov = max(r.overshoot_pct for r in apc)
@@ -562,7 +643,6 @@ def _tank_targets(sc: TankScenario, rows: list[Row], info: Mapping[str, Any]) ->
             f" (target <= 5 %: {_verdict(ov <= 5.0)}); steady-state error at most "
             f"{sse:.2e} V (target < 0.05 V, 0.5 % of the 10 V range: {_verdict(sse < 0.05)})."
         )
-    osc = {d["controller"]: d for d in info.get("oscillation", [])}
     if apc and not sc.minimum_phase and "mimo-apc-adaptive" in osc:
         d = osc["mimo-apc-adaptive"]
         sse = max(r.steady_state_error for r in apc)
@@ -609,17 +689,23 @@ def _robustness_section(robustness: Sequence[Mapping[str, Any]]) -> list[str]:
     out += [
         ROBUSTNESS_MD.strip(),
         "",
-        "| sweep | supervision | draws | success share | failed draws | covariance resets "
-        "(draws with one) | median worst tail error (V) | step overshoot median / max % | "
-        "draws over 5 % overshoot | fault-clearing overshoot median / max % of offset | "
-        "median IAE (V s) |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "Each sweep runs twice: with the default predictor (noise filter 1.5 T of order 4) "
+        "and with the paper's (`noise_filter_s = 0`). The filter makes the loop slower to "
+        "correct a badly wrong prior and overshoot an output step (the sensor fault's "
+        "clearing); the paper's predictor chatters on noise (55 / 63 V/V on the pumps).",
+        "",
+        "| sweep | predictor | supervision | draws | success share | failed draws | "
+        "covariance resets (draws with one) | median worst tail error (V) | step overshoot "
+        "median / max % | draws over 5 % overshoot | fault-clearing overshoot median / max % "
+        "of offset | median IAE (V s) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in robustness:
         fails = r.get("failures", [])
         sweep = "with y1 sensor fault" if r.get("sensor_fault") else "mismatch, noise, cold prior"
+        law = "paper's" if r.get("noise_filter_s") == 0.0 else "default"
         out.append(
-            f"| {sweep} | {'on' if r.get('supervision') else 'off'} | {r['draws']} | "
+            f"| {sweep} | {law} | {'on' if r.get('supervision') else 'off'} | {r['draws']} | "
             f"{100 * r['success_share']:.1f} % | "
             f"{', '.join(map(str, fails)) if fails else 'none'} | "
             f"{r.get('covariance_resets', '')} ({r.get('draws_with_reset', '')}) | "

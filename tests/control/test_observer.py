@@ -27,8 +27,10 @@ def _histories(model: ArxModel, u: np.ndarray, c: np.ndarray | None, pre: int):
     us = np.vstack([np.tile(u[0], (pre, 1)), u])
     ys = np.tile(y_ss, (us.shape[0], 1))
     for k in range(pre, us.shape[0]):
-        ys[k] = cc + sum(model.A[i] @ ys[k - 1 - i] for i in range(model.n)) + sum(
-            model.B[i] @ us[k - 1 - i] for i in range(model.m)
+        ys[k] = (
+            cc
+            + sum(model.A[i] @ ys[k - 1 - i] for i in range(model.n))
+            + sum(model.B[i] @ us[k - 1 - i] for i in range(model.m))
         )
     return ys, us, y_ss
 
