@@ -12,7 +12,8 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from numpy.typing import ArrayLike
 
-from ._checks import as_finite_vector
+from ._checks import as_finite_vector, positive_int
+from .diagnostics import ControllerDiagnostics
 from .errors import DimensionError
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -41,7 +42,55 @@ def expansion_matrix(r: int, s: int, n: int, m: int) -> np.ndarray:
 
 
 class ControllerStateMixin:
-    """``state`` / ``restore`` / ``structure`` / ``reset_history`` of the controller."""
+    """Persistence, history refill, bumpless transfer and the diagnostics snapshot."""
+
+    @property
+    def diagnostics(self) -> ControllerDiagnostics:
+        """Snapshot of the last sample (allocated on access, not in the hot path)."""
+        est = self._mrls
+        law = self._law or self._factorize()
+        bump = bool(self._bumpless_total)
+        return ControllerDiagnostics(
+            sample=self._sample,
+            prediction_error=tuple(float(v) for v in est.last_error),
+            trace_p=float(est.trace),
+            resets=est.resets,
+            trace_bound_count=est.trace_bound_count,
+            adapted=est.updated,
+            h_rcond=float(law.rcond),
+            law_status=law.status.name.lower(),
+            limited=tuple(
+                False if bump else bool(a != b) for a, b in zip(self._u, self._u_law, strict=True)
+            ),
+            desired=tuple(float(v) for v in self._yd),
+            u_law=tuple(float(v) for v in self._u_law),
+            saturated=tuple(bool(v) for v in self._saturated),
+            approach_scale=float(self._alpha),
+            setpoint_clamped=tuple(bool(v) for v in self._clamp.clamped),
+            noise_std=tuple(float(v) for v in self.noise.std),
+            dead_zone=tuple(float(v) for v in self._gate.error_band) if self._gate else (),
+        )
+
+    def begin_bumpless_transfer(self, samples: int) -> None:
+        """Make the switch to automatic bumpless.
+
+        At the next :meth:`step` the law's output is offset so that the input equals the
+        last applied one (no step at the switch); the offset then fades out linearly over
+        ``samples`` samples. Call it when the loop enters AUTO from MANUAL or HOLD.
+        """
+        self._bumpless_total = positive_int(samples, "samples")
+        self._bumpless_left = self._bumpless_total
+        self._bumpless_offset = None
+
+    def _bumpless(self, u_law: np.ndarray, u_prev: np.ndarray) -> np.ndarray:
+        if self._bumpless_offset is None:
+            self._bumpless_offset = u_prev - u_law
+        weight = self._bumpless_left / self._bumpless_total
+        self._bumpless_left -= 1
+        out = u_law + weight * self._bumpless_offset
+        if self._bumpless_left <= 0:
+            self._bumpless_total = 0
+        return out
 
     def state(self: MimoApc) -> Mapping[str, object]:  # type: ignore[misc]
         """Return everything needed to warm-start an identical controller."""

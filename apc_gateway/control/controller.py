@@ -32,21 +32,19 @@ from numpy.typing import ArrayLike
 from scipy.linalg import blas
 
 from ._checks import as_finite_vector, broadcast_vector, positive_int
+from ._law_limits import RESOLVE_RCOND, LawLimitsMixin
 from ._state import ControllerStateMixin, expansion_matrix
 from .arx import ArxModel
 from .constrained import (
-    approach_scale,
     at_limits,
     bounded_law,
-    input_box,
     range_box,
-    steady_state_reachable,
 )
 from .diagnostics import ControllerDiagnostics
 from .driver import DriverBlock
 from .errors import DimensionError, ParameterError
 from .gating import AdaptationGate
-from .law import LawFactor, LawStatus, factorize_law
+from .law import LawFactor, LawStatus
 from .limits import ActuatorLimits
 from .mrls import AdaptationEvent, AdaptationSettings, Mrls
 from .noise import NoiseEstimator
@@ -60,14 +58,6 @@ _ddot, _dgemv = blas.ddot, blas.dgemv
 
 OffsetMode = Literal["none", "bias", "delta"]
 
-_RESOLVE_RCOND = 0.2
-"""Below this reciprocal condition number of ``H`` (``sigma_min / sigma_max``, without the
-priority weights) the law is not solved again for
-saturated inputs, only clipped: the inputs then act on the outputs nearly in one
-direction, and replacing a saturated one by the others trades the outputs' difference for
-their common mode (measured on the non-minimum-phase Johansson P+ tank, rcond(H) = 0.05 at
-Np = 134: the re-solve oscillates between the pump limits after the valve change)."""
-
 
 def _vector(value: ArrayLike, size: int, name: str) -> np.ndarray:
     """Fast path of :func:`as_finite_vector` for float arrays of the right shape."""
@@ -78,7 +68,7 @@ def _vector(value: ArrayLike, size: int, name: str) -> np.ndarray:
     return as_finite_vector(value, size, name)
 
 
-class MimoApc(ControllerStateMixin):
+class MimoApc(ControllerStateMixin, LawLimitsMixin):
     """MIMO adaptive predictive controller.
 
     Parameters
@@ -301,33 +291,6 @@ class MimoApc(ControllerStateMixin):
             return self.model
         return ArxModel.from_theta(self._M.T, self.r, self.s, self._na, self._ma)
 
-    @property
-    def diagnostics(self) -> ControllerDiagnostics:
-        """Snapshot of the last sample (allocated on access, not in the hot path)."""
-        est = self._mrls
-        law = self._law or self._factorize()
-        bump = bool(self._bumpless_total)
-        return ControllerDiagnostics(
-            sample=self._sample,
-            prediction_error=tuple(float(v) for v in est.last_error),
-            trace_p=float(est.trace),
-            resets=est.resets,
-            trace_bound_count=est.trace_bound_count,
-            adapted=est.updated,
-            h_rcond=float(law.rcond),
-            law_status=law.status.name.lower(),
-            limited=tuple(
-                False if bump else bool(a != b) for a, b in zip(self._u, self._u_law, strict=True)
-            ),
-            desired=tuple(float(v) for v in self._yd),
-            u_law=tuple(float(v) for v in self._u_law),
-            saturated=tuple(bool(v) for v in self._saturated),
-            approach_scale=float(self._alpha),
-            setpoint_clamped=tuple(bool(v) for v in self._clamp.clamped),
-            noise_std=tuple(float(v) for v in self.noise.std),
-            dead_zone=tuple(float(v) for v in self._gate.error_band) if self._gate else (),
-        )
-
     def desired(self) -> np.ndarray:
         """``y_d(k+Np)`` of the last sample, shape ``(r,)`` (the setpoint in manual)."""
         return self._yd.copy()
@@ -421,7 +384,7 @@ class MimoApc(ControllerStateMixin):
             u_cmd = self._bumpless(u_law, u_prev)
         else:
             u_cmd = u_law
-            if self.saturation_aware and self._h_rcond >= _RESOLVE_RCOND:
+            if self.saturation_aware and self._h_rcond >= RESOLVE_RCOND:
                 # range limits only: a rate limit binds for a sample or two on every
                 # transient, and re-solving for it would let the low-priority outputs
                 # give way each time (docs/control.md); it is clipped below
@@ -439,47 +402,6 @@ class MimoApc(ControllerStateMixin):
             self._observer.push_input(u)
         self._u = u
         return u.copy()
-
-    def _constraint_aware(
-        self,
-        yd: np.ndarray,
-        y_hold: np.ndarray,
-        yk: np.ndarray,
-        spk: np.ndarray,
-        u_prev: np.ndarray,
-    ) -> np.ndarray:
-        """Slow the approach of the constraint-aware outputs to keep the input inside."""
-        lo_r, hi_r = range_box(self.limits, self.constraint_margin)
-        if not steady_state_reachable(self._static_gain(), yk, spk, u_prev, lo_r, hi_r):
-            return yd  # no feasible trajectory: the law and the priorities decide
-        lo, hi = input_box(self.limits, u_prev, self.sample_time, self.constraint_margin)
-        u_stop = u_prev + self._F @ (yk - y_hold)
-        beta = approach_scale(self._F, u_stop, yd - yk, self.constraint_aware, lo, hi)
-        if beta is None or (beta >= 1.0).all():
-            return yd
-        self._alpha = float(beta.min())
-        return yk + beta * (yd - yk)
-
-    def begin_bumpless_transfer(self, samples: int) -> None:
-        """Make the switch to automatic bumpless.
-
-        At the next :meth:`step` the law's output is offset so that the input equals the
-        last applied one (no step at the switch); the offset then fades out linearly over
-        ``samples`` samples. Call it when the loop enters AUTO from MANUAL or HOLD.
-        """
-        self._bumpless_total = positive_int(samples, "samples")
-        self._bumpless_left = self._bumpless_total
-        self._bumpless_offset = None
-
-    def _bumpless(self, u_law: np.ndarray, u_prev: np.ndarray) -> np.ndarray:
-        if self._bumpless_offset is None:
-            self._bumpless_offset = u_prev - u_law
-        weight = self._bumpless_left / self._bumpless_total
-        self._bumpless_left -= 1
-        out = u_law + weight * self._bumpless_offset
-        if self._bumpless_left <= 0:
-            self._bumpless_total = 0
-        return out
 
     def track(self, y: ArrayLike, u_applied: ArrayLike, *, adapt: bool = True) -> None:
         """Run one sample in manual/hold mode: learn from the input the plant really got.
@@ -556,42 +478,6 @@ class MimoApc(ControllerStateMixin):
         if self._observer is not None:
             return self._observer.free_response()
         return _dgemv(1.0, self._predictor.K, self._x)
-
-    def _factorize(self) -> LawFactor:
-        """Factorise the priority-weighted ``H``; set the law's gain ``F``."""
-        p = self.priority
-        H = self._predictor.H
-        with np.errstate(all="ignore"):
-            sv = np.linalg.svd(H, compute_uv=False) if np.isfinite(H).all() else np.zeros(1)
-        self._h_rcond = float(sv[-1] / sv[0]) if sv.size and sv[0] > 0 else 0.0
-        factor = factorize_law(p[:, None] * H, self.rcond_min)
-        singular = factor.status is LawStatus.SINGULAR
-        self._F = np.zeros_like(self._F) if singular else factor.W * p[None, :]
-        if self.move_suppression > 0.0 and not singular:
-            Hw = p[:, None] * self._predictor.H
-            lam = self.move_suppression * float(np.linalg.norm(Hw, 2))
-            self._F = np.linalg.solve(Hw.T @ Hw + lam * lam * np.eye(self.s), Hw.T) * p[None, :]
-        return factor
-
-    def _law_delta(self) -> float:
-        """Move weight of the bounded re-solve: tiny, the damping when ill-conditioned."""
-        smax = float(np.linalg.norm(self.priority[:, None] * self._predictor.H, 2))
-        return max(smax, 1e-300) * max(self.rcond_min, self.move_suppression)
-
-    def _static_gain(self) -> np.ndarray | None:
-        """Static gain of the (increments or absolute) model; ``None`` for an integrator."""
-        if not self._gain_valid:
-            mdl = self.model
-            try:
-                with np.errstate(all="ignore"):
-                    g = mdl.dc_gain()
-                cond = np.linalg.cond(np.eye(self.r) - mdl.A.sum(axis=0))
-                ok = bool(np.isfinite(g).all() and cond < 1e8)
-            except np.linalg.LinAlgError:
-                ok = False
-            self._gain = g if ok else None
-            self._gain_valid = True
-        return self._gain
 
     def _refresh_model(self) -> None:
         """Rebuild the absolute prediction model and its coefficients from Theta."""

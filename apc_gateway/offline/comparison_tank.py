@@ -270,8 +270,9 @@ def full_scenarios() -> list[Scenario]:
 
 
 def short_scenarios() -> list[Scenario]:
-    """Short versions for the tests: the paper's (fast) tank only, shorter PRBS (the
-    non-minimum-phase run also with 2 mV noise).
+    """Short versions for the tests: the paper's (fast) tank only, shorter PRBS.
+
+    The non-minimum-phase run also with 2 mV noise (with the full prior).
     """
     y0, T1 = _start("paper", (0.7, 0.6))
     mp = _mp_scenario("min-phase-paper", "paper", T1, y0)

@@ -115,7 +115,13 @@ def test_quality_report_has_the_tables_and_one_plot_per_scenario(tmp_path) -> No
     traces: dict = {}
     result = run_quality(["min-phase-paper"], robustness_draws=0, traces=traces)
     assert set(traces) == {"min-phase-paper"}
-    assert set(traces["min-phase-paper"]) == {"mimo-apc-adaptive", "pi", "siso-apc", "mpc-oracle"}
+    assert set(traces["min-phase-paper"]) == {
+        "mimo-apc-adaptive",
+        "mimo-apc-paper-law",
+        "pi",
+        "siso-apc",
+        "mpc-oracle",
+    }
     from apc_gateway.offline.quality import render_results_md
 
     md_path = write_quality_report(
@@ -156,6 +162,7 @@ def test_bench_quality_report_from_the_command_line(tmp_path, capsys) -> None:
     assert {r["scenario"] for r in out["rows"]} == {"min-phase-paper"}
     assert {r["controller"] for r in out["rows"]} == {
         "mimo-apc-adaptive",
+        "mimo-apc-paper-law",
         "pi",
         "siso-apc",
         "mpc-oracle",
@@ -184,7 +191,10 @@ def test_non_minimum_phase_section_reports_horizon_and_stability() -> None:
     md = render_results_md(result, details)
     assert f"the automatic choice is Np = {hz['horizon']}" in md
     assert "(target: stable tracking of both levels: met)" in md
-    assert "- Coupling: MIMO-APC total ISE" in md and "(-99." in md
+    # the SISO pair and the PI lose the levels: said so, not scored as an ISE gain
+    assert "- Coupling: the decentralised SISO-APC pair is unstable here" in md
+    assert "- The PI (Johansson's, tuned for the minimum-phase P- set and rescaled) is" in md
+    assert "| siso-apc | y2 | no: unstable (end error" in md
 
 
 def test_tuned_driver_section_without_the_baselines_says_so() -> None:
