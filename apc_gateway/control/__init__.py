@@ -17,7 +17,7 @@ from .constrained import approach_scale, at_limits, bounded_law, input_box
 from .controller import MimoApc, OffsetMode
 from .diagnostics import ControllerDiagnostics
 from .driver import DriverBlock, ReferenceModel
-from .errors import ControlError, DimensionError, MeasurementError, ParameterError
+from .errors import ControlError, DimensionError, MeasurementError, ParameterError, StateError
 from .identify import fit_arx
 from .law import LawFactor, LawStatus, factorize_law, solve_law
 from .limits import ActuatorLimits
@@ -51,6 +51,7 @@ __all__ = [
     "PredictionCoefficients",
     "ReferenceModel",
     "SetpointClamp",
+    "StateError",
     "approach_scale",
     "at_limits",
     "bounded_law",

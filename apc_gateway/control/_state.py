@@ -1,207 +1,171 @@
-"""Persistence and history handling of :class:`~apc_gateway.control.MimoApc` (private).
+"""Validation of a stored controller state before it is restored (private).
 
-Kept apart from the control law so that each module has one purpose: what is saved, what
-a stored state must match, and how the histories are refilled after a gap.
+A state file may be damaged or hostile while still being valid JSON: every value is
+checked here (types, shapes, finiteness, magnitudes, counters) and anything else is a
+:class:`StateError`, never an ``OverflowError``, ``RecursionError`` or ``KeyError``.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
-from numpy.typing import ArrayLike
 
-from ._checks import as_finite_vector, positive_int
-from .diagnostics import ControllerDiagnostics
-from .errors import DimensionError
+from .errors import StateError
 
-if TYPE_CHECKING:  # pragma: no cover
-    from .controller import MimoApc
+if TYPE_CHECKING:
+    from .prediction import HorizonPredictor
 
-__all__ = ["ControllerStateMixin", "expansion_matrix"]
+__all__ = [
+    "MAX_COUNTER",
+    "MAX_SIGNAL",
+    "check_predictions",
+    "check_tree",
+    "counter",
+    "entry",
+    "finite_array",
+    "flag",
+    "mapping",
+]
+
+MAX_SIGNAL = 1e12
+"""Largest magnitude of a stored signal (histories, inputs, offsets)."""
+
+MAX_COUNTER = 2**53
+"""Largest stored counter (samples, updates, resets)."""
+
+_MAX_ANY = 1e16  # any stored number (the covariance is bounded by trace_max <= 1e15)
+_MAX_DEPTH = 8
+_MAX_TEXT = 1000
 
 
-def expansion_matrix(r: int, s: int, n: int, m: int) -> np.ndarray:
-    """Matrix ``T`` with ``[A'_1..A'_{n+1} | B'_1..B'_{m+1}] = Theta_delta^T T + [I 0..]``.
+def _shown(value: Any) -> str:
+    text = repr(value)
+    return text if len(text) <= 60 else f"{text[:60]}... ({len(text)} characters)"
 
-    ``A'_1 = I + A_1``, ``A'_i = A_i - A_{i-1}``, ``A'_{n+1} = -A_n`` (likewise for B);
-    shape ``(r n + s m, r (n+1) + s (m+1))``. Its product with the absolute regressor,
-    ``T @ x``, is the increments regressor ``[Dy(k-1)..Dy(k-n) | Du..]``.
+
+def check_tree(value: Any, where: str = "state") -> None:
+    """Refuse anything but bounded, finite numbers, short strings, lists and mappings.
+
+    Also for the fields a newer controller adds: they are judged generically.
+
+    Raises
+    ------
+    StateError
+        Naming the first bad value's place.
     """
-    T = np.zeros((r * n + s * m, r * (n + 1) + s * (m + 1)))
-    eye_r, eye_s = np.eye(r), np.eye(s)
-    for i in range(n):
-        T[i * r : (i + 1) * r, i * r : (i + 1) * r] = eye_r
-        T[i * r : (i + 1) * r, (i + 1) * r : (i + 2) * r] = -eye_r
-    rA, cA = r * n, r * (n + 1)
-    for i in range(m):
-        T[rA + i * s : rA + (i + 1) * s, cA + i * s : cA + (i + 1) * s] = eye_s
-        T[rA + i * s : rA + (i + 1) * s, cA + (i + 1) * s : cA + (i + 2) * s] = -eye_s
-    return T
-
-
-class ControllerStateMixin:
-    """Persistence, history refill, bumpless transfer and the diagnostics snapshot."""
-
-    @property
-    def diagnostics(self) -> ControllerDiagnostics:
-        """Snapshot of the last sample (allocated on access, not in the hot path)."""
-        est = self._mrls
-        law = self._law or self._factorize()
-        bump = bool(self._bumpless_total)
-        return ControllerDiagnostics(
-            sample=self._sample,
-            prediction_error=tuple(float(v) for v in est.last_error),
-            trace_p=float(est.trace),
-            resets=est.resets,
-            trace_bound_count=est.trace_bound_count,
-            adapted=est.updated,
-            h_rcond=float(law.rcond),
-            law_status=law.status.name.lower(),
-            limited=tuple(
-                False if bump else bool(a != b) for a, b in zip(self._u, self._u_law, strict=True)
-            ),
-            desired=tuple(float(v) for v in self._yd),
-            u_law=tuple(float(v) for v in self._u_law),
-            saturated=tuple(bool(v) for v in self._saturated),
-            approach_scale=float(self._alpha),
-            setpoint_clamped=tuple(bool(v) for v in self._clamp.clamped),
-            noise_std=tuple(float(v) for v in self.noise.std),
-            dead_zone=tuple(float(v) for v in self._gate.error_band) if self._gate else (),
-        )
-
-    def begin_bumpless_transfer(self, samples: int) -> None:
-        """Make the switch to automatic bumpless.
-
-        At the next :meth:`step` the law's output is offset so that the input equals the
-        last applied one (no step at the switch); the offset then fades out linearly over
-        ``samples`` samples. Call it when the loop enters AUTO from MANUAL or HOLD.
-        """
-        self._bumpless_total = positive_int(samples, "samples")
-        self._bumpless_left = self._bumpless_total
-        self._bumpless_offset = None
-
-    def _bumpless(self, u_law: np.ndarray, u_prev: np.ndarray) -> np.ndarray:
-        if self._bumpless_offset is None:
-            self._bumpless_offset = u_prev - u_law
-        weight = self._bumpless_left / self._bumpless_total
-        self._bumpless_left -= 1
-        out = u_law + weight * self._bumpless_offset
-        if self._bumpless_left <= 0:
-            self._bumpless_total = 0
-        return out
-
-    def state(self: MimoApc) -> Mapping[str, object]:  # type: ignore[misc]
-        """Return everything needed to warm-start an identical controller."""
-        obs = self._observer
-        return {
-            "structure": self.structure(),
-            "estimator": self._mrls.state(),
-            "x": self._x.copy(),
-            "driver_y": self._driver_y.copy(),
-            "driver_sp": self._driver_sp.copy(),
-            "u": self._u.copy(),
-            "sample": self._sample,
-            "bumpless": {
-                "total": self._bumpless_total,
-                "left": self._bumpless_left,
-                "offset": None if self._bumpless_offset is None else self._bumpless_offset.copy(),
-            },
-            "observer": None if obs is None else {"t": obs.t.copy(), "z": obs.z.copy()},
-            "noise": self.noise.state(),
-        }
-
-    def structure(self: MimoApc) -> dict[str, object]:  # type: ignore[misc]
-        """The model structure a stored state must match to be restored."""
-        return {
-            "r": self.r,
-            "s": self.s,
-            "n": self.n,
-            "m": self.m,
-            "horizon": self.horizon,
-            "offset": self.offset,
-            "driver_p": self.driver.p,
-            "driver_q": self.driver.q,
-        }
-
-    def reset_history(self: MimoApc, y0: ArrayLike, u0: ArrayLike) -> None:  # type: ignore[misc]
-        """Refill every history with a constant operating point (after a restart or gap).
-
-        Parameters
-        ----------
-        y0 : array_like, shape (r,)
-        u0 : array_like, shape (s,)
-        """
-        yk = as_finite_vector(y0, self.r, "y0")
-        uk = as_finite_vector(u0, self.s, "u0")
-        self._x[: self._dA] = np.tile(yk, self._na)
-        self._x[self._dA : self._dA + self._dB] = np.tile(uk, self._ma)
-        self._driver_y[:] = yk
-        self._driver_sp[:] = yk
-        self._sp = yk
-        self._yd = yk.copy()
-        self._u = uk
-        self._u_law = uk
-        self._bumpless_total = 0
-        self._reset_filters(yk, uk)
-
-    def restore(self: MimoApc, state: Mapping[str, Any]) -> None:  # type: ignore[misc]
-        """Restore a state from :meth:`state`.
-
-        States saved before the observer and the noise estimate existed restore too: the
-        filtered histories then start at rest at the stored last output and input, and
-        the noise estimate starts afresh.
-
-        Raises
-        ------
-        DimensionError
-            If the stored structure differs from this controller's.
-        """
-        if dict(state["structure"]) != self.structure():
-            raise DimensionError(
-                f"stored controller structure {state['structure']} differs from {self.structure()}"
-            )
-        arrays = {
-            key: np.array(state[key], dtype=float) for key in ("x", "driver_y", "driver_sp", "u")
-        }
-        for key, arr in arrays.items():
-            current = getattr(self, "_" + key)
-            if arr.shape != current.shape or not np.isfinite(arr).all():
-                raise DimensionError(f"stored {key} has shape {arr.shape}, need {current.shape}")
-        self._mrls.restore(state["estimator"])
-        for key, arr in arrays.items():
-            setattr(self, "_" + key, arr)
-        self._sample = int(state["sample"])
-        bump = state.get("bumpless") or {}
-        self._bumpless_total = int(bump.get("total", 0))
-        self._bumpless_left = int(bump.get("left", 0))
-        offset = bump.get("offset")
-        self._bumpless_offset = None if offset is None else np.array(offset, dtype=float)
-        self._refresh_model()
-        y_last = self._x[: self.r].copy()
-        u_last = self._u.copy()
-        self._sp = y_last.copy()
-        self._yd = y_last.copy()
-        obs, stored = self._observer, state.get("observer")
-        if obs is not None:
-            z = None if not stored else np.array(stored["z"], dtype=float)
-            same = (
-                stored
-                and np.array_equal(np.array(stored["t"], dtype=float), obs.t)
-                and z is not None
-                and z.shape == obs.z.shape
-                and np.isfinite(z).all()
-            )
-            if same:
-                obs.z[:] = z
-            else:  # another filter (or none) when saved: start it at rest
-                obs.reset(y_last, u_last)
-        noise = state.get("noise")
-        if noise:
-            try:
-                self.noise.restore(noise)
-            except ValueError:
-                self.noise.reset()
+    stack: list[tuple[Any, str, int]] = [(value, where, 0)]
+    while stack:
+        v, at, depth = stack.pop()
+        if depth > _MAX_DEPTH:
+            raise StateError(f"{at}: nested more than {_MAX_DEPTH} levels deep")
+        if v is None or isinstance(v, bool):
+            continue
+        if isinstance(v, int | np.integer):
+            if abs(int(v)) > MAX_COUNTER:
+                raise StateError(f"{at}: {_shown(v)} is out of range")
+        elif isinstance(v, float | np.floating):
+            if not (math.isfinite(v) and abs(v) <= _MAX_ANY):
+                raise StateError(f"{at}: {_shown(v)} is not a finite number of bounded size")
+        elif isinstance(v, str):
+            if len(v) > _MAX_TEXT:
+                raise StateError(f"{at}: a string of {len(v)} characters")
+        elif isinstance(v, np.ndarray):
+            if v.dtype.kind not in "biuf":
+                raise StateError(f"{at}: an array of {v.dtype}, not of numbers")
+            if v.dtype.kind == "f" and not np.isfinite(v).all():
+                raise StateError(f"{at}: holds NaN or infinite values")
+            if v.size and float(np.max(np.abs(v))) > _MAX_ANY:
+                raise StateError(f"{at}: holds values beyond {_MAX_ANY:g}")
+        elif isinstance(v, Mapping):
+            stack.extend((x, f"{at}.{k}", depth + 1) for k, x in v.items())
+        elif isinstance(v, list | tuple):
+            stack.extend((x, f"{at}[{i}]", depth + 1) for i, x in enumerate(v))
         else:
-            self.noise.reset()
+            raise StateError(f"{at}: a {type(v).__name__} is not a state value")
+
+
+def mapping(value: Any, where: str) -> Mapping[str, Any]:
+    """``value`` as a mapping, or :class:`StateError`."""
+    if not isinstance(value, Mapping):
+        raise StateError(f"{where}: must be a mapping, got {type(value).__name__}")
+    return value
+
+
+def entry(state: Mapping[str, Any], key: str, where: str) -> Any:
+    """``state[key]``, or :class:`StateError` naming the missing key."""
+    if key not in state:
+        raise StateError(f"{where}: has no {key!r}")
+    return state[key]
+
+
+def finite_array(value: Any, shape: tuple[int, ...], where: str, bound: float) -> np.ndarray:
+    """A new float array of ``shape`` with finite entries of magnitude ``<= bound``.
+
+    Raises
+    ------
+    StateError
+        Wrong shape (ragged lists included), not numbers, NaN/inf, too large.
+    """
+    if isinstance(value, np.ndarray) and value.dtype.kind not in "biuf":
+        raise StateError(f"{where}: an array of {value.dtype}, not of numbers")
+    if isinstance(value, bool | str | bytes | Mapping):
+        raise StateError(f"{where}: must be an array of shape {shape}, got {_shown(value)}")
+    try:
+        arr = np.array(value, dtype=float, order="F")
+    except (TypeError, ValueError, OverflowError) as exc:
+        raise StateError(f"{where}: not an array of numbers ({str(exc)[:80]})") from None
+    if arr.shape != shape:
+        raise StateError(f"{where}: has shape {arr.shape}, need {shape}")
+    if not np.isfinite(arr).all():
+        raise StateError(f"{where}: holds NaN or infinite values")
+    if arr.size and float(np.max(np.abs(arr))) > bound:
+        raise StateError(f"{where}: holds values beyond {bound:g}")
+    return arr
+
+
+def counter(value: Any, where: str, maximum: int = MAX_COUNTER) -> int:
+    """A whole number in ``[0, maximum]`` (bools and floats refused)."""
+    if isinstance(value, bool) or not isinstance(value, int | np.integer):
+        raise StateError(f"{where}: must be a whole number, got {_shown(value)}")
+    if not 0 <= int(value) <= maximum:
+        raise StateError(f"{where}: {_shown(value)} is outside [0, {maximum}]")
+    return int(value)
+
+
+def flag(value: Any, where: str) -> bool:
+    """A bool (not a number)."""
+    if not isinstance(value, bool | np.bool_):
+        raise StateError(f"{where}: must be true or false, got {_shown(value)}")
+    return bool(value)
+
+
+def check_predictions(
+    predictor: HorizonPredictor, theta: np.ndarray, expand: np.ndarray | None
+) -> None:
+    """Refuse a stored ``Theta`` whose predictions over the horizon overflow.
+
+    Parameters
+    ----------
+    predictor : HorizonPredictor
+        A scratch predictor of the controller's absolute model (it is overwritten).
+    theta : ndarray, shape (d, r)
+        The stored parameters.
+    expand : ndarray or None
+        The increments-to-absolute expansion (``offset = "delta"``), else None.
+    """
+    with np.errstate(all="ignore"):
+        if expand is not None:
+            predictor.M[:] = theta.T @ expand
+            predictor.M[:, : predictor.r] += np.eye(predictor.r)
+        else:
+            predictor.M[:] = theta.T
+        predictor.update()
+        worst = max(float(np.max(np.abs(predictor.K))), float(np.max(np.abs(predictor.H))))
+    if not worst <= MAX_SIGNAL:  # also NaN
+        raise StateError(
+            f"state.estimator.theta: the stored model's predictions over the horizon reach "
+            f"{worst:.3g}: refused"
+        )

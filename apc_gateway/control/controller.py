@@ -33,7 +33,7 @@ from scipy.linalg import blas
 
 from ._checks import as_finite_vector, broadcast_vector, positive_int
 from ._law_limits import RESOLVE_RCOND, LawLimitsMixin
-from ._state import ControllerStateMixin, expansion_matrix
+from ._persistence import ControllerStateMixin, expansion_matrix
 from .arx import ArxModel
 from .constrained import (
     at_limits,

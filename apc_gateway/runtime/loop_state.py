@@ -117,7 +117,7 @@ class LoopPersistence:
             return controller
         try:
             doc = load_state(self.path, loop.name)
-            controller.restore(doc["controller"])
+            controller.restore(doc.get("controller"))  # none: the one StateError
             controller.reset_history(y, u_now)
         except FileNotFoundError:
             _log.info("%s: no saved state at %s: cold start", loop.name, self.path)
