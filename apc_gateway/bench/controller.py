@@ -228,6 +228,7 @@ def _large_case(samples: int) -> CaseResult:
         driver=DriverBlock.first_order(3.0, 1.0, 10, outputs=r),
         limits=ActuatorLimits(-10.0, 10.0, rate_max=5.0, size=r),
         adaptation=AdaptationSettings(forgetting=0.995, p0=1.0, reset_threshold=0.5),
+        offset="none",  # an absolute model of a plant without offset
     )
     sp = _schedule(rng, samples, -np.ones(r), np.ones(r), 50)
     ns: list[int] = []

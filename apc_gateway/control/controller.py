@@ -36,7 +36,6 @@ from ._law_limits import RESOLVE_RCOND, LawLimitsMixin
 from ._persistence import ControllerStateMixin, expansion_matrix
 from .arx import ArxModel
 from .constrained import (
-    at_limits,
     bounded_law,
     range_box,
 )
@@ -161,8 +160,6 @@ class MimoApc(ControllerStateMixin, LawLimitsMixin):
         self.offset: OffsetMode = offset
         self.driver = driver
         self.limits = limits if limits is not None else ActuatorLimits.unlimited(s)
-        if np.shape(self.limits.u_min) != (s,):
-            raise DimensionError(f"limits are for {np.shape(self.limits.u_min)} inputs, need {s}")
         self.rcond_min = float(rcond_min)
         self.priority = broadcast_vector(1.0 if priority is None else priority, r, "priority")
         if not (np.isfinite(self.priority).all() and (self.priority > 0).all()):
@@ -241,9 +238,28 @@ class MimoApc(ControllerStateMixin, LawLimitsMixin):
         self._saturated = np.zeros(s, dtype=bool)
         self._gain: np.ndarray | None = None
         self._gain_valid = False
+        self._model_version = 0
         self._refresh_model()
 
     # ------------------------------------------------------------ properties
+    @property
+    def limits(self) -> ActuatorLimits:
+        """The actuator limits (assigning new ones refreshes what is derived from them)."""
+        return self._limits
+
+    @limits.setter
+    def limits(self, value: ActuatorLimits) -> None:
+        if np.shape(value.u_min) != (self.s,):
+            raise DimensionError(f"limits are for {np.shape(value.u_min)} inputs, need {self.s}")
+        self._limits = value
+        self._range = range_box(value)
+        lo = np.asarray(value.u_min, dtype=float)
+        hi = np.asarray(value.u_max, dtype=float)
+        width = np.where(np.isfinite(hi - lo), hi - lo, 1.0)
+        self._sat_lo, self._sat_hi = lo + 1e-9 * width, hi - 1e-9 * width
+        steps = np.asarray(value.rate_max, dtype=float) * self.sample_time
+        self._rate_step = np.where(np.isfinite(steps), steps * (1.0 - 1e-9), np.inf)
+
     @property
     def u(self) -> np.ndarray:
         """Input applied at the last sample, shape ``(s,)`` (a copy)."""
@@ -388,14 +404,17 @@ class MimoApc(ControllerStateMixin, LawLimitsMixin):
                 # range limits only: a rate limit binds for a sample or two on every
                 # transient, and re-solving for it would let the low-priority outputs
                 # give way each time (docs/control.md); it is clipped below
-                lo, hi = range_box(self.limits)
+                lo, hi = self._range
                 if (u_law < lo).any() or (u_law > hi).any():
                     delta = self._law_delta()
                     u_cmd = bounded_law(
                         H, yd - free, u_prev, lo, hi, self.priority, delta, start=u_law
                     ).u
         u = self.limits.apply(u_cmd, u_prev, T)
-        self._saturated = at_limits(u, u_prev, self.limits, T)
+        # at a limit: on a range bound or moved by a full rate step (at_limits, inlined)
+        self._saturated = (
+            (u <= self._sat_lo) | (u >= self._sat_hi) | (np.abs(u - u_prev) >= self._rate_step)
+        )
         self._sp = spk
         self._x[self._dA : self._dA + self.s] = u
         if self._observer is not None:
@@ -450,9 +469,8 @@ class MimoApc(ControllerStateMixin, LawLimitsMixin):
         self.noise.update(yk)
         fit, confirm, thr = True, False, None
         if self._gate is not None:
-            e = yk - self._M @ x  # the a-priori error the estimator will compute
-            A = self._M[:, :dA].reshape(r, self._na, r).transpose(1, 0, 2)
-            decision = self._gate.decide(e, A, yk - x[dA - r : dA])
+            e = yk - _dgemv(1.0, self._M, x)  # the a-priori error the estimator computes
+            decision = self._gate.decide(e, self._A_abs, yk - x[dA - r : dA], self._model_version)
             fit, thr = decision.fit, decision.reset_threshold
             confirm = decision.excited
         psi, target = (self._expand @ x, yk - x[:r]) if self.offset == "delta" else (x, yk)
@@ -482,11 +500,14 @@ class MimoApc(ControllerStateMixin, LawLimitsMixin):
     def _refresh_model(self) -> None:
         """Rebuild the absolute prediction model and its coefficients from Theta."""
         self._law = None
+        self._model_version += 1
         self._gain_valid = False
         if self.offset == "delta":  # M = Theta^T T_expand + [I 0 ...]: made absolute
             np.matmul(self._mrls.theta.T, self._expand, out=self._M)
             self._M[:, : self.r] += self._eye_r
         self._predictor.update()  # in absolute modes Theta^T is the predictor's model rows
+        r = self.r
+        self._A_abs = self._M[:, : self._dA].reshape(r, self._na, r).transpose(1, 0, 2)
         if self._observer is not None:
             self._observer.update(self._M)
 

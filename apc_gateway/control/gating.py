@@ -127,8 +127,12 @@ class AdaptationGate:
         self.noise = noise
         self.window = positive_int(settings.error_window, "error_window")
         self._errors = np.zeros((self.window, self.r))
+        self._sum = np.zeros(self.r)
         self._filled = 0
         self._next = 0
+        self._key: tuple[int, int] | None = None
+        self._sigma_one = np.zeros(self.r)
+        self._sigma_mean = np.zeros(self.r)
         self.error_mean = np.zeros(self.r)
         self.error_band = np.zeros(self.r)
         self._reset_base = (
@@ -147,8 +151,12 @@ class AdaptationGate:
         """Forget the error history (after a gap in the data)."""
         self._filled = 0
         self._next = 0
+        self._errors[:] = 0.0
+        self._sum[:] = 0.0
 
-    def decide(self, e: np.ndarray, A: np.ndarray, y_change: np.ndarray) -> GateDecision:
+    def decide(
+        self, e: np.ndarray, A: np.ndarray, y_change: np.ndarray, model_version: int = -1
+    ) -> GateDecision:
         """Decide for one sample.
 
         Parameters
@@ -159,18 +167,28 @@ class AdaptationGate:
             Autoregressive matrices of the absolute prediction model.
         y_change : ndarray, shape (r,)
             ``y(k) - y(k-n)`` over the regressor's window.
+        model_version : int
+            Changes whenever the model changes (the noise bands are cached per model and
+            noise estimate); -1 recomputes them every sample.
         """
         st = self.settings
         sd = self.noise.std
-        self._errors[self._next] = e
-        self._next = (self._next + 1) % self.window
+        i = self._next
+        self._sum += e - self._errors[i]
+        self._errors[i] = e
+        self._next = (i + 1) % self.window
         self._filled = min(self._filled + 1, self.window)
-        self.error_mean = self._errors[: self._filled].mean(axis=0)
+        self.error_mean = self._sum / self._filled
+        key = (model_version, self.noise.version)
+        if model_version < 0 or key != self._key:
+            self._key = key
+            self._sigma_one = prediction_error_std(A, sd)
+            self._sigma_mean = averaged_error_std(A, sd, self.window)
         thr = None
         if self._reset_base is not None:
             thr = self._reset_base
             if st.reset_sigma > 0:
-                thr = np.maximum(thr, st.reset_sigma * prediction_error_std(A, sd))
+                thr = np.maximum(thr, st.reset_sigma * self._sigma_one)
         if not self.active:
             return GateDecision(True, True, True, thr)
         if not self.noise.ready:  # the gates need the noise level
@@ -179,10 +197,10 @@ class AdaptationGate:
         excited = True
         if st.excitation_sigma > 0 and not quiet:
             z = y_change / sd
-            excited = bool(np.mean(z * z) >= 2.0 * st.excitation_sigma**2)
+            excited = bool(z @ z >= 2.0 * self.r * st.excitation_sigma**2)
         model_error = True
         if st.dead_zone_sigma > 0:
-            self.error_band = st.dead_zone_sigma * averaged_error_std(A, sd, self.window)
+            self.error_band = st.dead_zone_sigma * self._sigma_mean
             full = self._filled == self.window
             model_error = full and bool((np.abs(self.error_mean) > self.error_band).any())
         return GateDecision(excited and model_error, excited, model_error, thr)

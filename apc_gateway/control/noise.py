@@ -94,6 +94,8 @@ class NoiseEstimator:
         self._hist = np.zeros((2, self.r))
         self._seen = 0
         self.std = np.zeros(self.r)
+        self.version = 0
+        """Incremented whenever :attr:`std` changes (for caches of derived quantities)."""
 
     @property
     def ready(self) -> bool:
@@ -111,7 +113,8 @@ class NoiseEstimator:
         self._fill = 0
         self._seen = 0
         self._scales = np.zeros((0, self.r))
-        self.std[:] = 0.0
+        self.std = np.zeros(self.r)
+        self.version += 1
 
     def restart_differences(self) -> None:
         """Forget the last two outputs only (a gap: do not difference across it)."""
@@ -130,9 +133,11 @@ class NoiseEstimator:
                 self._fill = 0
                 n = self._scales.shape[0]
                 self.std = self._scales.min(axis=0) * _MIN_BIAS[n - 1]
+                self.version += 1
             elif not self._scales.shape[0] and self._fill >= self.min_samples:
                 part = self._buf[: self._fill]
                 self.std = np.median(part, axis=0) * (_MAD_TO_STD / _SQRT6)
+                self.version += 1
         h[1] = h[0]
         h[0] = y
         self._seen += 1
@@ -152,6 +157,7 @@ class NoiseEstimator:
         self._scales = scales
         self._count = int(state["count"])  # type: ignore[call-overload]
         self.std = std
+        self.version += 1
         self._fill = 0
         self._seen = 0
 

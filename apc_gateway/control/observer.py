@@ -167,10 +167,27 @@ class FilteredPredictor:
         R = self._C.copy()
         H = np.zeros((r, s))
         for _ in range(self.horizon):
-            H += R @ self._Gamma
-            R = R @ Phi
+            H += R[:, :r] @ B1 + R[:, ub : ub + s]  # R Gamma
+            R = self._times_phi(R, top)
         self.K[:] = R
         self.H[:] = H
+
+    def _times_phi(self, R: np.ndarray, top: np.ndarray) -> np.ndarray:
+        """``R @ Phi`` from Phi's structure (the model rows, shifts, the input's filter).
+
+        ``O(r dz)`` besides the one ``(r, r) @ (r, dz)`` product of the model rows,
+        instead of a dense ``(r, dz) @ (dz, dz)``.
+        """
+        r, s, ub, Lu, nt = self.r, self.s, self._ub, self.Lu, self.nt
+        out = R[:, :r] @ top
+        out[:, : ub - r] += R[:, r:ub]  # y_f(k-i+1) -> y_f(k-i)
+        u0 = R[:, ub : ub + s]
+        for i in range(1, nt + 1):  # u_f(k) = u* - sum t_i u_f(k-i)
+            out[:, ub + (i - 1) * s : ub + i * s] -= self.t[i - 1] * u0
+        if Lu > 1:
+            out[:, ub : ub + (Lu - 1) * s] += R[:, ub + s : ub + Lu * s]
+        out[:, -1] += R[:, -1]
+        return out
 
     # ----------------------------------------------------------------- state
     def reset(self, y0: np.ndarray, u0: np.ndarray) -> None:

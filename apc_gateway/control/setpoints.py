@@ -70,6 +70,8 @@ class OperatingLimits:
         for name, arr in (("low", lo), ("high", hi)):
             arr.setflags(write=False)
             object.__setattr__(self, name, arr)
+        object.__setattr__(self, "_none", bool(np.isneginf(lo).all() and np.isposinf(hi).all()))
+        object.__setattr__(self, "_no_clamp", np.zeros(self.size, dtype=bool))
 
     @classmethod
     def unlimited(cls, size: int) -> OperatingLimits:
@@ -78,6 +80,9 @@ class OperatingLimits:
 
     def clamp(self, ysp: ArrayLike) -> SetpointClamp:
         """Clamp setpoints into the limits; see :func:`clamp_setpoints`."""
+        if self._none and isinstance(ysp, np.ndarray) and ysp.shape == (self.size,):  # type: ignore[attr-defined]
+            sp = as_finite_vector(ysp, self.size, "ysp")
+            return SetpointClamp(values=sp, clamped=self._no_clamp, requested=sp)  # type: ignore[attr-defined]
         return clamp_setpoints(ysp, self.low, self.high)
 
 

@@ -66,9 +66,12 @@ def arx_scenario(noise_std: float = 0.01, seed: int = 1) -> tuple[MimoApc, ArxPl
 
     The plant is :func:`~plant_emulators.models.arx_plant.demo_arx_plant` (outputs at
     rest at (2, 1), measurement noise ``noise_std``); the prior has input gains 30 % too
-    high (its constant term starts at the rest point); the controller adapts with
-    forgetting 0.995, covariance reset at a prediction error of 0.3 and the bias
-    regressor for offset-free tracking. Setpoints step on both outputs every 60 s.
+    high; the controller adapts with forgetting 0.995 and covariance reset at a prediction
+    error of 0.3, offset-free by the default increments form (the bias regressor needs
+    the estimator to learn the offset, which the noise gate rightly refuses on this noise:
+    final error 0.08 V against 0.002 V). Setpoints step on both outputs every 60 s.
+    Measured: y1's first step overshoots 48 % with the default noise filter and the
+    30 %-wrong gain (3 % with ``noise_filter_s=0``, which chatters on the noise instead).
     """
     plant = demo_arx_plant(noise_std=noise_std, seed=seed)
     prior = ArxModel(plant.A, plant.B * 1.3)
@@ -82,7 +85,6 @@ def arx_scenario(noise_std: float = 0.01, seed: int = 1) -> tuple[MimoApc, ArxPl
         adaptation=AdaptationSettings(
             forgetting=0.995, p0=10.0, reset_threshold=0.3, dead_zone=2 * noise_std
         ),
-        offset="bias",
         y0=plant.outputs(),
     )
     steps = np.array([[2.0, 1.0], [4.0, 1.0], [4.0, 3.0], [1.0, 2.0], [2.0, 1.0]])
