@@ -9,7 +9,11 @@
 ``"robustness"`` comes from :func:`~apc_gateway.offline.robustness.run_robustness` (100
 seeded draws of plant mismatch, sensor noise and a data-sheet cold-start prior on the
 paper's tank, with the paper's valve change; MIMO-APC with and without covariance-reset
-supervision; then the same draws with a y1 transmitter fault, ``"sensor_fault": true``).
+supervision; then the same draws with a y1 transmitter fault, ``"sensor_fault": true``;
+each with the default predictor and the paper's, ``"noise_filter_s": 0.0``). The
+pseudo-scenario ``"field-behaviour"`` adds ``"field"``: the measurements of
+:mod:`~apc_gateway.offline.field` (issue 11: drift, noise gain, the noise filter's
+trade-off curve, saturation, the constraint-aware driver, simultaneous steps).
 
 Scenarios live in :data:`SCENARIOS`, a registry of ``name -> runner``; a runner takes
 ``seed``, a ``traces`` dict (or ``None``) and a ``details`` dict (or ``None``) and returns
