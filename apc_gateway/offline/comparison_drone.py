@@ -574,9 +574,10 @@ def run_drone_comparison(
     dead zone 1e-4 (updates stop once the prediction error is at rounding level, so no
     drift while hovering, where the regressor carries no excitation) and no
     error-triggered resets (the plant does not change during the flight; the trace bound,
-    ``10 d p0``, still limits covariance wind-up). Its total ISE is within 0.2 % of the
-    grid's best (``p0 = 1``), which however overshoots 25 % on yaw; this one stays below
-    1 % on every axis.
+    ``10 d p0``, still limits covariance wind-up). Re-run with the noise-gated
+    adaptation of this version: its total ISE is within 0.01 % of the grid's best
+    (dead zone 0); every grid point overshoots 3-4.3 % (the first manoeuvre, before the
+    noise level is known, is flown on the wrong prior).
     """
     del seed
     sp = drone_setpoints()

@@ -380,7 +380,10 @@ def _drone_section(rows: list[Row]) -> list[str]:
         "pole's time constant x 1.3), adaptation on: forgetting 0.995, p0 = 100, dead zone "
         "1e-4, no error-triggered resets, trace bound 10 d p0 (default). Chosen on a grid "
         "(forgetting 1 / 0.995 / 0.98 x p0 0.1 / 1 / 100 x dead zone 0 / 1e-4) for total "
-        "ISE: within 0.2 % of the grid's best, which overshoots 25 % on yaw.",
+        "ISE, re-run with this version's noise-gated adaptation: within 0.01 % of the "
+        "grid's best (forgetting 0.995, p0 = 100, no dead zone). Every grid point "
+        "overshoots 3-4.3 %: the first manoeuvre comes before the noise level is known, so "
+        "it is not fitted, and the 30 %-wrong prior flies it.",
         "- `pd`: decentralised PD (derivative on the measurement, filter N = 10), each "
         "axis tuned by `tune_pd_min_itae`: minimum ITAE of that axis' step sizes of the "
         "flight (each from rest, 12 s) subject to overshoot <= 5 %, on the same plant and "
@@ -390,7 +393,7 @@ def _drone_section(rows: list[Row]) -> list[str]:
         "after every step (sign-alternating, decaying over a few seconds on z; see the "
         "plot): the total variation of its commands over the flight, sum |u(k) - u(k-1)|, "
         "is 38 / 39 / 62 / 8 on x / y / z / yaw, against 9.5 / 9.9 / 7.1 / 4.1 for "
-        "`mimo-apc` and 27 / 26 / 20 / 16 for the oracle MPC (measured while writing this "
+        "`mimo-apc` and 26 / 26 / 19 / 16 for the oracle MPC (measured while writing this "
         "section). A plant engineer would detune it; we kept the objective the issue "
         "names.",
         f"- `mpc-oracle`: `CondensedMpc` on the true plant coefficients "
