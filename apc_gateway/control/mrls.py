@@ -223,6 +223,9 @@ class Mrls:
         self._trace_q = float(self.d)
         self.samples = 0
         self.updates = 0
+        """Samples the estimator learnt from: fitted, or confirming the model (eq. 38)."""
+        self.fits = 0
+        """Samples fitted (Theta changed, eq. 37)."""
         self.resets = 0
         self.trace_bound_count = 0
         self.trace_bounded = False
@@ -354,7 +357,8 @@ class Mrls:
         _dsyr(-alpha, q, a=Q, overwrite_a=1)  # (38) without 1/gamma
         self._trace_q -= alpha * _ddot(q, q)
         sigma *= self._inv_gamma
-        self.updates += int(fit)
+        self.updates += 1
+        self.fits += int(fit)
         self.updated = fit
         if self.updates % _CHECK_EVERY == 0:
             sigma = self._check(sigma)
@@ -393,6 +397,7 @@ class Mrls:
             "P": self.P,
             "samples": self.samples,
             "updates": self.updates,
+            "fits": self.fits,
             "resets": self.resets,
             "trace_bound_count": self.trace_bound_count,
             "samples_since_reset": min(self.samples - self._last_reset, 10**9),
@@ -436,6 +441,7 @@ class Mrls:
         out: dict[str, object] = {"theta": theta, "P": P}
         for key in ("samples", "updates", "resets", "trace_bound_count"):
             out[key] = counter(entry(st, key, where), f"{where}.{key}")
+        out["fits"] = counter(st.get("fits", out["updates"]), f"{where}.fits")
         out["samples_since_reset"] = counter(
             st.get("samples_since_reset", 10**9), f"{where}.samples_since_reset"
         )
@@ -449,7 +455,7 @@ class Mrls:
         self._Q = P
         self._sigma = 1.0
         self._trace_q = float(np.trace(P))  # type: ignore[call-overload]
-        for key in ("samples", "updates", "resets", "trace_bound_count"):
+        for key in ("samples", "updates", "resets", "trace_bound_count", "fits"):
             setattr(self, key, v[key])
         self._last_reset = self.samples - v["samples_since_reset"]  # type: ignore[operator]
         self.trace_bounded = bool(v["trace_bounded"])

@@ -89,7 +89,7 @@ def drift_test(
     for _ in range(seconds):
         y = plant.step(ctrl.step(y, y0), 1.0)
     B1 = ctrl.model.B.copy()
-    updates = ctrl.estimator.updates
+    updates = ctrl.estimator.fits
     os_, ise_ = _step(ctrl, plant, y, y0)
     plant2, y2 = _tank(noise, seed + 1000)
     fresh = build_controller(cfg, y2, _U0)

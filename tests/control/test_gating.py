@@ -71,9 +71,9 @@ def test_confirm_updates_the_covariance_only_and_fit_false_nothing(rng):
     assert est.trace == pytest.approx(trace0) and np.array_equal(est.theta, theta0)
     est.update(psi, y, fit=False, confirm=True)
     assert est.trace < trace0 and np.array_equal(est.theta, theta0)
-    assert est.updates == 0 and not est.updated
+    assert est.fits == 0 and est.updates == 1 and not est.updated
     est.update(psi, y)
-    assert est.updates == 1 and not np.array_equal(est.theta, theta0)
+    assert est.fits == 1 and est.updates == 2 and not np.array_equal(est.theta, theta0)
 
 
 def test_dead_zone_fits_only_the_excess():

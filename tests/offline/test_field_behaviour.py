@@ -63,12 +63,12 @@ def test_the_covariance_reset_still_fires_at_the_valve_change_and_the_loop_re_ad
     for k in range(200):
         if k == 30:
             plant.set_flow_ratios(0.6)
-            before = ctrl.estimator.updates
+            before = ctrl.estimator.fits
         y = plant.step(ctrl.step(y, y0 + (0.5 if k >= 100 else 0.0)), 1.0)
     events = ctrl.drain_events()
     resets = [e for e in events if e.kind == "covariance_reset" and e.cause == "prediction_error"]
     assert resets and 30 <= resets[0].sample <= 40
-    assert ctrl.estimator.updates > before
+    assert ctrl.estimator.fits > before
     assert np.abs(y - (y0 + 0.5)).max() < 0.02
 
 
