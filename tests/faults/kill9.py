@@ -248,8 +248,10 @@ def run_kills(
                     r.outcome = kinds[m.lastgroup or ""]
                     r.removed = len(stale - _temps(state_dir))
                     if index == 0 or sabotaged:  # let the start save once
+                        # (a damaged file is not absent: wait for a valid one, or a slow
+                        # first save leaves the damage behind the kill)
                         end = time.monotonic() + 30
-                        while _state_file(state_dir) == "absent" and time.monotonic() < end:
+                        while _state_file(state_dir) != "valid" and time.monotonic() < end:
                             time.sleep(0.005)
                     if not early:
                         r.delay_s = rng.uniform(0.0, max_delay)
