@@ -226,6 +226,9 @@ class Mrls:
         """Samples the estimator learnt from: fitted, or confirming the model (eq. 38)."""
         self.fits = 0
         """Samples fitted (Theta changed, eq. 37)."""
+        self.examined = 0
+        """Samples the estimator was allowed to learn from (not frozen, ``adapt=True``,
+        not after a reset): the gate then decides; counted since creation or restore."""
         self.resets = 0
         self.trace_bound_count = 0
         self.trace_bounded = False
@@ -320,6 +323,7 @@ class Mrls:
         self.updated = False
         if self.frozen or not adapt or self.samples <= self._no_fit_until:
             return e
+        self.examined += 1
         inv_thr = self._inv_threshold
         if inv_thr is not None and self.samples - self._last_reset > self.settings.reset_holdoff:
             w = e * inv_thr if reset_threshold is None else e / reset_threshold

@@ -89,18 +89,20 @@ async def test_nan_sensor_is_bad_never_written_and_pauses_adaptation():
             est = gw.loop.controller.estimator
             emu.inject("nan:y1")
             await until(lambda: gw.loop.status.quality.get("y1") == "BAD", 2, "BAD quality")
-            updates, v1 = est.updates, emu.runner.read("v1")
+            updates, examined, v1 = est.updates, est.examined, emu.runner.read("v1")
             n_fault = len(gw.trace.t)
             await asyncio.sleep(0.4)  # 16 periods of bad data
-            assert est.updates == updates  # adaptation paused
+            assert est.updates == updates and est.examined == examined  # adaptation paused
             assert emu.runner.read("v1") == v1  # nothing written from bad data
             assert gw.loop.status.mode.name == "HOLD"  # after 3 bad cycles
             assert "signal:y1" in gw.loop.faults.active
             assert all(s["good"] is False for s in gw.trace.status[n_fault + 1 :])
             emu.clear("all")
             await until(lambda: gw.loop.status.quality.get("y1") == "GOOD", 2, "GOOD again")
-            # adaptation resumes (in HOLD, tracking) once the histories hold measured data
-            await until(lambda: est.updates > updates, 5, "adaptation resumed")
+            # adaptation resumes (in HOLD, tracking) once the histories hold measured data:
+            # the estimator examines samples again (whether one is fitted is the noise gate's
+            # decision: a plant at rest in HOLD carries nothing to learn)
+            await until(lambda: est.examined > examined, 5, "adaptation resumed")
             assert "signal:y1" not in gw.loop.faults.active
             emu.runner.write("mode_request", 2)
             await until(lambda: gw.loop.status.mode.name == "AUTO", 5, "AUTO again")
