@@ -17,7 +17,6 @@ returns plain numbers. The paper's tank (Table 3) at ``T = 1 s`` unless stated.
 from __future__ import annotations
 
 import dataclasses
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -25,6 +24,7 @@ import numpy as np
 from apc_gateway.baselines import DecentralizedPid
 from apc_gateway.config.loader import load_loop_config
 from apc_gateway.config.models import LoopConfig
+from apc_gateway.configs_data import QUADTANK_MODBUS, packaged_loop_file
 from apc_gateway.control import MimoApc, at_limits, ise, overshoot
 from apc_gateway.runtime.controller_factory import build_controller
 from plant_emulators.models import QUADTANK_PARAMETER_SETS, DroneModel, QuadTankModel
@@ -46,8 +46,9 @@ __all__ = [
     "tank_config",
 ]
 
-TANK_CONFIG = Path(__file__).resolve().parents[2] / "configs" / "quadtank-modbus.toml"
-"""The shipped loop file the tank measurements use."""
+TANK_CONFIG = packaged_loop_file(QUADTANK_MODBUS)
+"""The shipped tank loop file the measurements use (the package's copy of
+``configs/quadtank-modbus.toml``, so a wheel install can run them)."""
 
 _PAPER = QUADTANK_PARAMETER_SETS["paper"]
 _U0 = np.asarray(_PAPER.v_nominal, dtype=float)
