@@ -45,6 +45,11 @@ def telemetry_record(loop: ControlLoop, have_reading: bool) -> dict[str, Any]:
         "resets": diag.resets if diag else 0,
         "latency_ms": st.latency_ms,
         "overruns": st.overruns,
+        "noise_std": (
+            dict(zip(outputs, (_num(v) for v in ctrl.noise_std), strict=True))
+            if ctrl is not None
+            else {}
+        ),
     }
 
 

@@ -225,6 +225,7 @@ TELEMETRY_JSON_SCHEMA: Final[dict[str, Any]] = {
         "resets",
         "latency_ms",
         "overruns",
+        "noise_std",
         "dropped",
     ],
     "additionalProperties": False,
@@ -257,6 +258,10 @@ TELEMETRY_JSON_SCHEMA: Final[dict[str, Any]] = {
             "description": "Read-to-write latency of this cycle (ms).",
         },
         "overruns": {"type": "integer", "minimum": 0, "description": "Missed deadlines so far."},
+        "noise_std": {
+            "$ref": "#/$defs/signals",
+            "description": "Online estimate of each output's sensor noise (std, eng. units).",
+        },
         "dropped": {
             "type": "integer",
             "minimum": 0,
@@ -360,6 +365,7 @@ def telemetry_record(
     resets: int,
     latency_ms: float,
     overruns: int,
+    noise_std: Mapping[str, float | None],
     dropped: int,
 ) -> dict[str, Any]:
     """Build one telemetry record (schema ``apc-gateway/telemetry/1``).
@@ -391,6 +397,9 @@ def telemetry_record(
         Latency of the cycle (ms, finite, >= 0).
     overruns : int
         Missed deadlines so far.
+    noise_std : Mapping[str, float or None]
+        The controller's online estimate of each output's sensor noise (standard
+        deviation, output units; empty before the controller starts).
     dropped : int
         Records the sink has dropped so far.
 
@@ -422,6 +431,7 @@ def telemetry_record(
         "resets": _count(resets, "resets"),
         "latency_ms": _finite(latency_ms, "latency_ms", minimum=0.0),
         "overruns": _count(overruns, "overruns"),
+        "noise_std": _signals(noise_std, "noise_std"),
         "dropped": _count(dropped, "dropped"),
     }
 

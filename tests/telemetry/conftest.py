@@ -106,6 +106,7 @@ def cycle_fields(cycle: int = 0, **over: object) -> dict[str, object]:
         "resets": 0,
         "latency_ms": 0.42,
         "overruns": 0,
+        "noise_std": {"h1": 0.002, "h2": 0.002},
     }
     fields.update(over)
     return fields

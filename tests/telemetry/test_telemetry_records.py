@@ -126,6 +126,7 @@ def telemetry(**over: Any) -> dict[str, Any]:
         "resets": 1,
         "latency_ms": 0.4,
         "overruns": 0,
+        "noise_std": {"h1": 0.002, "h2": None},
         "dropped": 3,
     }
     fields.update(over)
@@ -363,6 +364,7 @@ def test_any_generated_telemetry_record_validates(
         resets=0,
         latency_ms=latency,
         overruns=0,
+        noise_std=u,
         dropped=0,
     )
     assert validate(wire(rec), records.TELEMETRY_JSON_SCHEMA) == []
