@@ -23,7 +23,14 @@ from apc_gateway.config.models import LoopConfig, TelemetryConfig
 from apc_gateway.fieldbus.base import FieldbusAdapter
 from apc_gateway.runtime import ControlLoop, LoopStatus, SignalPlan
 from apc_gateway.runtime.guard import ends_task
-from apc_gateway.runtime.plan import ACK, HEARTBEAT, MODE, applied_signal, setpoint_signal
+from apc_gateway.runtime.plan import (
+    ACK,
+    HEARTBEAT,
+    MODE,
+    applied_signal,
+    limit_signal,
+    setpoint_signal,
+)
 from apc_gateway.telemetry.base import NullSink, TelemetrySink
 
 __all__ = ["LoopSpec", "build_adapter", "build_sinks", "run_service", "state_path_for"]
@@ -58,6 +65,9 @@ def _locations(cfg: LoopConfig, kind: str) -> dict[str, Any]:
         where[o.name] = getattr(o, kind)
         if getattr(o, f"setpoint_{kind}") is not None:
             where[setpoint_signal(o.name)] = getattr(o, f"setpoint_{kind}")
+        for which, key in (("lo", f"low_limit_{kind}"), ("hi", f"high_limit_{kind}")):
+            if getattr(o, key) is not None:
+                where[limit_signal(o.name, which)] = getattr(o, key)
     for i in cfg.inputs:
         where[i.name] = getattr(i, kind)
         if getattr(i, f"applied_{kind}") is not None:

@@ -174,6 +174,14 @@ def _register_problems(cfg: LoopConfig) -> list[str]:
                 f"outputs[{i}].modbus: a controlled variable is a number, not a "
                 f"{o.modbus.table} bit"
             )
+        for key in ("low_limit_modbus", "high_limit_modbus"):
+            reg = getattr(o, key)
+            why = None if reg is None else register_misfit(reg, np.array(o.range))
+            if why is not None:
+                out.append(
+                    f"outputs[{i}].{key}: limits in the range [{o.range[0]:g}, "
+                    f"{o.range[1]:g}] do not fit the {reg.type} register ({why})"
+                )
         sp = o.setpoint_modbus
         if sp is not None:
             lo, hi = o.setpoint_range or o.range

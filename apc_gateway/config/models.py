@@ -139,6 +139,12 @@ class OutputSignal(_Model):
     operating_limits: tuple[FiniteFloat, FiniteFloat] | None = None
     """Operator low/high limits of this output (CV operating limits); setpoints are
     clamped into them. ``None``: no limits beyond the setpoint range."""
+    low_limit_modbus: Register | None = None
+    """HMI register of the operator low limit (a change is a request; see docs)."""
+    high_limit_modbus: Register | None = None
+    """HMI register of the operator high limit."""
+    low_limit_node: NodeId | None = None
+    high_limit_node: NodeId | None = None
 
     _range = field_validator("range", "setpoint_range", "operating_limits")(
         lambda v: v if v is None else _check_range(v)
@@ -528,8 +534,9 @@ def _check_modbus_points(cfg: LoopConfig) -> None:
 
     for i, o in enumerate(cfg.outputs):
         need(o.modbus, f"outputs[{i}].modbus", False)
-        if o.setpoint_modbus is not None:
-            need(o.setpoint_modbus, f"outputs[{i}].setpoint_modbus", True)
+        for key in ("setpoint_modbus", "low_limit_modbus", "high_limit_modbus"):
+            if getattr(o, key) is not None:
+                need(getattr(o, key), f"outputs[{i}].{key}", True)
     for i, inp in enumerate(cfg.inputs):
         need(inp.modbus, f"inputs[{i}].modbus", True)
     if cfg.mode.modbus is not None:
@@ -567,7 +574,7 @@ def _check_opcua_nodes(cfg: LoopConfig) -> None:
 def _nodes(cfg: LoopConfig) -> list[tuple[str, str]]:
     out: list[tuple[str, str]] = []
     for i, o in enumerate(cfg.outputs):
-        for key in ("node", "setpoint_node"):
+        for key in ("node", "setpoint_node", "low_limit_node", "high_limit_node"):
             if getattr(o, key):
                 out.append((f"outputs[{i}].{key}", getattr(o, key)))
     for i, inp in enumerate(cfg.inputs):
@@ -588,8 +595,9 @@ def _registers(cfg: LoopConfig) -> list[tuple[str, Register]]:
     for i, o in enumerate(cfg.outputs):
         if o.modbus:
             out.append((f"outputs[{i}].modbus", o.modbus))
-        if o.setpoint_modbus:
-            out.append((f"outputs[{i}].setpoint_modbus", o.setpoint_modbus))
+        for key in ("setpoint_modbus", "low_limit_modbus", "high_limit_modbus"):
+            if getattr(o, key):
+                out.append((f"outputs[{i}].{key}", getattr(o, key)))
     for i, inp in enumerate(cfg.inputs):
         if inp.modbus:
             out.append((f"inputs[{i}].modbus", inp.modbus))

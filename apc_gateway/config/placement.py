@@ -84,7 +84,9 @@ def _written(cfg: LoopConfig) -> list[tuple[str, tuple]]:
         plc = ("modbus", p.host, p.port, p.device_id)  # type: ignore[union-attr]
         regs = [(f"inputs[{i}].modbus", x.modbus) for i, x in enumerate(cfg.inputs)]
         regs += [
-            (f"outputs[{i}].setpoint_modbus", o.setpoint_modbus) for i, o in enumerate(cfg.outputs)
+            (f"outputs[{i}].{key}", getattr(o, key))
+            for i, o in enumerate(cfg.outputs)
+            for key in ("setpoint_modbus", "low_limit_modbus", "high_limit_modbus")
         ]
         regs += [("mode.modbus", cfg.mode.modbus)]
         regs += [("heartbeat.modbus", cfg.heartbeat.modbus if cfg.heartbeat else None)]
@@ -95,7 +97,11 @@ def _written(cfg: LoopConfig) -> list[tuple[str, tuple]]:
         return out
     plc = ("opcua", cfg.plant.endpoint)  # type: ignore[union-attr]
     nodes = [(f"inputs[{i}].node", x.node) for i, x in enumerate(cfg.inputs)]
-    nodes += [(f"outputs[{i}].setpoint_node", o.setpoint_node) for i, o in enumerate(cfg.outputs)]
+    nodes += [
+        (f"outputs[{i}].{key}", getattr(o, key))
+        for i, o in enumerate(cfg.outputs)
+        for key in ("setpoint_node", "low_limit_node", "high_limit_node")
+    ]
     nodes += [
         ("mode.node", cfg.mode.node),
         ("heartbeat.node", cfg.heartbeat.node if cfg.heartbeat else None),

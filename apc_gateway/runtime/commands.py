@@ -12,6 +12,8 @@ in the loop file); when off the loop does not even subscribe.
 ``cmd/reset_covariance``  ``{}``: reset the estimator covariance
 ``cmd/ack``            ``{}`` or ``{"output": "y1"}``: acknowledge latched measurements
                        (all, or one output): the loop accepts them as they read now
+``cmd/limits``         ``{"output": "y1", "low": 2.0, "high": 8.0}``: the operator limits of
+                       an output (either may be left out: unchanged; ``null``: none)
 =====================  ===============================================================
 
 Every payload may also carry ``"id"`` (a string of at most 64 printable characters),
@@ -62,6 +64,7 @@ __all__ = [
     "CommandError",
     "CommandInbox",
     "CommandRules",
+    "LimitsCommand",
     "ModeCommand",
     "ResetCovarianceCommand",
     "SetpointCommand",
@@ -71,7 +74,7 @@ __all__ = [
 
 _log = logging.getLogger(__name__)
 
-COMMANDS: Final = ("mode", "setpoint", "reset_covariance", "ack")
+COMMANDS: Final = ("mode", "setpoint", "reset_covariance", "ack", "limits")
 """The command names (last chunk of ``apc/<site>/<loop>/cmd/<name>``)."""
 
 MAX_PAYLOAD_BYTES: Final = 1024
@@ -86,6 +89,7 @@ _FIELDS: Final[Mapping[str, frozenset[str]]] = {
     "setpoint": frozenset({"output", "value", "id"}),
     "reset_covariance": frozenset({"id"}),
     "ack": frozenset({"output", "id"}),
+    "limits": frozenset({"output", "low", "high", "id"}),
 }
 
 EventFn = Callable[[str, str, str, Mapping[str, Any]], None]
@@ -168,7 +172,37 @@ class AckCommand:
         return f"acknowledge {self.output or 'all outputs'}"
 
 
-Command = ModeCommand | SetpointCommand | ResetCovarianceCommand | AckCommand
+@dataclass(frozen=True, kw_only=True)
+class LimitsCommand:
+    """``cmd/limits``: the operator limits of one output (None: unchanged; NaN: none)."""
+
+    output: str
+    index: int
+    low: float | None = None
+    high: float | None = None
+    id: str | None = None
+    name: ClassVar[str] = "limits"
+
+    def data(self) -> dict[str, Any]:
+        """The command's fields for an event."""
+
+        def shown(v: float | None) -> float | str | None:
+            return "none" if v is not None and math.isnan(v) else v
+
+        return {
+            "command": self.name,
+            "output": self.output,
+            "low": shown(self.low),
+            "high": shown(self.high),
+            "id": self.id,
+        }
+
+    def describe(self) -> str:
+        """One line for a human."""
+        return f"limits of {self.output}"
+
+
+Command = ModeCommand | SetpointCommand | ResetCovarianceCommand | AckCommand | LimitsCommand
 """A validated command."""
 
 
@@ -287,7 +321,7 @@ def parse_command(name: str, payload: bytes, rules: CommandRules) -> Command:
 
     Returns
     -------
-    ModeCommand or SetpointCommand or ResetCovarianceCommand or AckCommand
+    ModeCommand or SetpointCommand or ResetCovarianceCommand or AckCommand or LimitsCommand
 
     Raises
     ------
@@ -336,6 +370,27 @@ def parse_command(name: str, payload: bytes, rules: CommandRules) -> Command:
                 f"value {value:g} is outside the setpoint range [{lo:g}, {hi:g}] of {output}"
             )
         return SetpointCommand(output=output, index=index, value=value, id=rid)
+    if name == "limits":
+        output = doc.get("output")
+        if not isinstance(output, str) or output not in rules.outputs:
+            raise CommandError(
+                f"unknown output {_short(output)} (outputs: {', '.join(rules.outputs)})"
+            )
+        if "low" not in doc and "high" not in doc:
+            raise CommandError("give 'low', 'high' or both (null removes a limit)")
+        bounds = {
+            key: (
+                None if key not in doc else math.nan if doc[key] is None else _number(doc[key], key)
+            )
+            for key in ("low", "high")
+        }
+        return LimitsCommand(
+            output=output,
+            index=rules.outputs.index(output),
+            low=bounds["low"],
+            high=bounds["high"],
+            id=rid,
+        )
     if name == "ack":
         output = doc.get("output")
         if output is not None and (not isinstance(output, str) or output not in rules.outputs):

@@ -30,10 +30,11 @@ from apc_gateway.fieldbus.base import FieldbusAdapter, FieldbusError, Quality, R
 from apc_gateway.telemetry.base import NullSink, TelemetrySink
 
 from .clock import Clock, MonotonicClock
-from .commands import AckCommand, CommandInbox, ModeCommand, SetpointCommand
+from .commands import AckCommand, CommandInbox, LimitsCommand, ModeCommand, SetpointCommand
 from .controller_factory import build_controller
 from .fault_book import FaultBook
 from .guard import ends_task
+from .limits import OperatorLimits
 from .loop_state import LoopPersistence
 from .measurements import Measurements
 from .mode_register import ModeRegister
@@ -135,6 +136,7 @@ class ControlLoop:
         )
         self.persistence = LoopPersistence(self, state_path)
         self.setpoints = Setpoints(config, self.plan, self.faults, self.event, self.clock.now)
+        self.limits = OperatorLimits(config, self.plan, self.event)
         self._u_ranges = [i.range for i in config.inputs]
         self._u_last: np.ndarray | None = None  # last input the plant was given by us
         # the inputs written in the last cycles, newest last (a frozen sensor's HOLD value)
@@ -281,7 +283,8 @@ class ControlLoop:
         good = not bad.any()
         self._handle_mode_register(reading, good)
         self.setpoints.read_registers(reading, writes, st.mode != Mode.MONITOR)
-        st.ysp = self.setpoints.as_dict()
+        self.limits.read_registers(reading, writes, st.mode != Mode.MONITOR)
+        self._publish_setpoints()
         changed, reason = self.modes.observe(inputs_good=good, comm_ok=True)
         if changed:
             self._set_mode(self.modes.mode, reason)
@@ -424,8 +427,15 @@ class ControlLoop:
                     self.commands.not_applied(accepted, reason)
             elif isinstance(cmd, SetpointCommand):
                 text = self.setpoints.command(cmd.index, cmd.value)
-                self.status.ysp = self.setpoints.as_dict()
+                self._publish_setpoints()
                 self.commands.applied(accepted, f"{text} (until its PLC register changes)")
+            elif isinstance(cmd, LimitsCommand):
+                ok, text = self.limits.request(cmd.index, cmd.low, cmd.high, "command")
+                if ok:
+                    self._publish_setpoints()
+                    self.commands.applied(accepted, text)
+                else:
+                    self.commands.not_applied(accepted, text)
             elif isinstance(cmd, AckCommand):
                 released = self.acknowledge(cmd.output, "command")
                 self.commands.applied(accepted, f"released: {', '.join(released) or 'none'}")
@@ -436,6 +446,11 @@ class ControlLoop:
             else:
                 self.controller.request_covariance_reset()
                 self.commands.applied(accepted, "covariance reset requested")
+
+    def _publish_setpoints(self) -> None:
+        """Status shows the setpoints the controller tracks: clamped into the limits."""
+        clamped = self.limits.clamp(self.setpoints.values)
+        self.status.ysp = dict(zip(self.plan.outputs, clamped.tolist(), strict=True))
 
     # ----------------------------------------------------------- control
     def _applied(self, reading: Reading) -> np.ndarray | None:
@@ -516,6 +531,9 @@ class ControlLoop:
                 return u
             return None
         ctrl = self._ensure_controller(y, u_now)
+        if self.limits.changed:
+            ctrl.set_operating_limits(self.limits.low, self.limits.high)
+            self.limits.changed = False
         self._coasted[:] = 0
         adapt = self._resync == 0
         self._resync = max(0, self._resync - 1)

@@ -7,11 +7,11 @@ signal names so they can never collide (``:`` is not allowed in a signal name).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 from apc_gateway.config.models import LoopConfig
 
-__all__ = ["ACK", "HEARTBEAT", "MODE", "SignalPlan"]
+__all__ = ["ACK", "HEARTBEAT", "MODE", "SignalPlan", "limit_signal"]
 
 MODE = ":mode"
 """Name of the mode register signal."""
@@ -26,6 +26,11 @@ ACK = ":ack"
 def setpoint_signal(output: str) -> str:
     """Name of the setpoint signal of an output."""
     return f"{output}:sp"
+
+
+def limit_signal(output: str, which: str) -> str:
+    """Name of an output's operator limit signal (``which``: ``"lo"`` or ``"hi"``)."""
+    return f"{output}:{which}"
 
 
 def applied_signal(inp: str) -> str:
@@ -47,6 +52,9 @@ class SignalPlan:
         Input name -> read-back signal name, for inputs with one.
     mode, heartbeat, ack : str or None
         Signal names, or None when not configured.
+    limits : dict
+        ``(output, "lo" | "hi")`` -> signal name, for the operator limits with an HMI
+        register or node.
     """
 
     outputs: tuple[str, ...]
@@ -56,6 +64,7 @@ class SignalPlan:
     mode: str | None
     heartbeat: str | None
     ack: str | None = None
+    limits: dict[tuple[str, str], str] = field(default_factory=dict)
 
     @classmethod
     def from_config(cls, config: LoopConfig) -> SignalPlan:
@@ -88,6 +97,15 @@ class SignalPlan:
             ack=(
                 ACK if config.ack is not None and has(config.ack.modbus, config.ack.node) else None
             ),
+            limits={
+                (o.name, which): limit_signal(o.name, which)
+                for o in config.outputs
+                for which, reg, node in (
+                    ("lo", o.low_limit_modbus, o.low_limit_node),
+                    ("hi", o.high_limit_modbus, o.high_limit_node),
+                )
+                if has(reg, node)
+            },
         )
 
     @property
@@ -97,6 +115,7 @@ class SignalPlan:
         return (
             *self.outputs,
             *self.setpoints.values(),
+            *self.limits.values(),
             *self.inputs,
             *self.applied.values(),
             *extra,
@@ -106,4 +125,4 @@ class SignalPlan:
     def writes(self) -> tuple[str, ...]:
         """Every signal the loop may write."""
         extra = [s for s in (self.mode, self.heartbeat, self.ack) if s]
-        return (*self.inputs, *self.setpoints.values(), *extra)
+        return (*self.inputs, *self.setpoints.values(), *self.limits.values(), *extra)

@@ -71,6 +71,9 @@ def snapshot(loop: ControlLoop) -> dict[str, Any]:
         "last_error": st.last_error,
         "faults": {k: v[0] for k, v in loop.faults.active.items()},
         "latched": dict(st.latched),
+        "setpoints_requested": loop.setpoints.as_dict(),
+        "limits": loop.limits.as_dict(),
+        "clamped": dict(zip(loop.plan.outputs, loop.limits.clamped.tolist(), strict=True)),
         "prediction_band": dict(
             zip(loop.plan.outputs, loop.measurements.band.scale.tolist(), strict=True)
         ),

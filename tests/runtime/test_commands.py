@@ -59,7 +59,7 @@ def test_rules_come_from_the_loop_file(rules: CommandRules) -> None:
     assert rules.outputs == ("y1", "y2")
     assert rules.setpoint_ranges == ((0.5, 9.5), (0.5, 9.5))
     assert rules.allowed_modes == {Mode.MONITOR, Mode.MANUAL, Mode.AUTO}
-    assert COMMANDS == ("mode", "setpoint", "reset_covariance", "ack")
+    assert COMMANDS == ("mode", "setpoint", "reset_covariance", "ack", "limits")
 
 
 def test_setpoint_range_falls_back_to_the_output_range() -> None:
