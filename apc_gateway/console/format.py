@@ -43,10 +43,11 @@ def format_state(reply: StateReply) -> str:
         f"{st.get('overruns', 0)}  missed {st.get('missed', 0)}  latency "
         f"{_num(st.get('latency_ms'), '.2f')} ms"
     ]
-    limits = st.get("limits") or {}
+    limits = st.get("signals") or {}
     outs: Mapping[str, Any] = limits.get("outputs") or {n: {} for n in st.get("y", {})}
     quality = st.get("quality") or {}
     latched = st.get("latched") or {}
+    oplim = st.get("limits") if isinstance(st.get("limits"), dict) else {}
     lines.append(
         f"  {'output':10s} {'value':>9s} {'setpoint':>9s} {'unit':5s} {'range':14s} "
         f"{'sp range':14s} {'quality':8s} latched"
@@ -57,6 +58,7 @@ def format_state(reply: StateReply) -> str:
             f"{_num(st.get('ysp', {}).get(name)):>9s} {lim.get('unit', '') or '':5s} "
             f"{_range(lim.get('range')):14s} {_range(lim.get('setpoint_range')):14s} "
             f"{quality.get(name, '-'):8s} {latched.get(name, '')}"
+            + (f"  operator limits {_range(oplim[name])}" if name in oplim else "")
         )
     ins: Mapping[str, Any] = limits.get("inputs") or {n: {} for n in st.get("u", {})}
     lines.append(f"  {'input':10s} {'value':>9s} {'':9s} {'unit':5s} {'range':14s} rate max")

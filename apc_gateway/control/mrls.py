@@ -21,7 +21,12 @@ Supervision, evaluated every sample in this order:
    next one.
 2. **Freeze** and **dead zone**: no supervision and no update while adaptation is frozen
    (or the caller passes ``adapt=False``); no update when every ``|e_i| <= dead_zone_i``
-   (noise must not drive the estimate).
+   (noise must not drive the estimate), and only the excess ``|e_i| - dead_zone_i`` is
+   fitted otherwise: the dead-zone function of robust adaptive control (Egardt 1979,
+   *Stability of Adaptive Controllers*, Springer LNCIS 20; Peterson and Narendra 1982,
+   *Bounded error adaptive control*, IEEE TAC 27(6), 1161-1168). The controller adds the
+   information gate of :mod:`~apc_gateway.control.gating` (``fit=False``: supervised but
+   not fitted), with a dead zone relative to the noise it estimates online.
 3. **Trace bound**: with ``gamma < 1`` and poor excitation ``P`` grows as ``gamma^-k``
    (covariance wind-up); ``P`` is scaled down whenever ``trace(P) > trace_max``.
 4. **Numerical guard**: ``psi^T P psi < 0`` (``P`` lost definiteness through rounding,
@@ -75,19 +80,27 @@ class AdaptationSettings:
     trace_max : float or None
         Bound on ``trace(P)``; ``None`` selects ``10 * d * p0``.
     dead_zone : float
-        No update while every ``|e_i|`` is at most this (output units); 0 disables.
-    frozen : bool
-        Start with adaptation frozen (prediction errors are still computed).
-    reset_skip : int or None
-        Samples after an error-triggered reset that are not fitted either (nor supervised).
-        The sample that triggered the reset is never fitted, but it stays in the regressor
-        of the next ``n`` samples (``n`` the output order of the model; in the increments
-        form a one-sample spike enters two increments, so ``n + 1``); fitting those would
-        teach the fresh, large covariance the outlier (measured on the paper's tank with a
-        +0.3 V step on a level sensor, ``tests/offline/test_supervision_outlier.py``: the
-        next setpoint step overshoots 25.6 % with 0, 0.0 % with 2). ``None`` selects ``n``,
-        ``n + 1`` in the increments form (:class:`~apc_gateway.control.MimoApc` fills it
-        in; a bare :class:`Mrls` treats ``None`` as 0).
+        No update while every ``|e_i|`` is at most this (output units); 0 disables. Only
+        the part of an error beyond the zone is fitted (the dead-zone function).
+    dead_zone_sigma : float
+        The noise-relative dead zone (applied by :class:`~apc_gateway.control.MimoApc`,
+        :mod:`~apc_gateway.control.gating`): a sample is fitted only when the prediction
+        error averaged over ``error_window`` samples exceeds this many standard
+        deviations of the average that the estimated measurement noise alone causes. 0
+        disables.
+    error_window : int
+        Samples of that average (8: noise averages out, a wrong model's correlated errors
+        do not).
+    reset_sigma : float
+        The reset threshold is at least this many standard deviations of the one-step
+        prediction error's noise (so noise alone does not reset the covariance); 0
+        disables.
+    excitation_sigma : float
+        Information gate (applied by :class:`~apc_gateway.control.MimoApc`): a sample is
+        fitted only when the outputs moved over the regressor's window by more than
+        noise, ``mean_j ((y_j(k) - y_j(k-n)) / sigma_j)^2 >= 2 excitation_sigma^2``.
+        Quiet operation at a constant setpoint then fits nothing, however long it lasts;
+        0 disables.
     """
 
     forgetting: float = 1.0
@@ -98,6 +111,10 @@ class AdaptationSettings:
     dead_zone: float | tuple[float, ...] = 0.0
     frozen: bool = False
     reset_skip: int | None = None
+    dead_zone_sigma: float = 3.0
+    error_window: int = 8
+    reset_sigma: float = 6.0
+    excitation_sigma: float = 3.0
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.forgetting) and 0.0 < self.forgetting <= 1.0):
@@ -109,6 +126,11 @@ class AdaptationSettings:
         positive_int(self.reset_holdoff, "reset_holdoff", minimum=0)
         if self.reset_skip is not None:
             positive_int(self.reset_skip, "reset_skip", minimum=0)
+        positive_int(self.error_window, "error_window")
+        for name in ("dead_zone_sigma", "reset_sigma", "excitation_sigma"):
+            v = getattr(self, name)
+            if not (isinstance(v, int | float) and math.isfinite(v) and v >= 0.0):
+                raise ParameterError(f"{name} must be >= 0, got {v!r}")
 
 
 @dataclass(frozen=True)
@@ -201,6 +223,12 @@ class Mrls:
         self._trace_q = float(self.d)
         self.samples = 0
         self.updates = 0
+        """Samples the estimator learnt from: fitted, or confirming the model (eq. 38)."""
+        self.fits = 0
+        """Samples fitted (Theta changed, eq. 37)."""
+        self.examined = 0
+        """Samples the estimator was allowed to learn from (not frozen, ``adapt=True``,
+        not after a reset): the gate then decides; counted since creation or restore."""
         self.resets = 0
         self.trace_bound_count = 0
         self.trace_bounded = False
@@ -239,7 +267,17 @@ class Mrls:
         return out
 
     # ----------------------------------------------------------------- update
-    def update(self, psi: np.ndarray, y: np.ndarray, *, adapt: bool = True) -> np.ndarray:
+    def update(
+        self,
+        psi: np.ndarray,
+        y: np.ndarray,
+        *,
+        adapt: bool = True,
+        fit: bool = True,
+        confirm: bool = False,
+        dead_zone: np.ndarray | None = None,
+        reset_threshold: np.ndarray | None = None,
+    ) -> np.ndarray:
         """Run one supervised MRLS step.
 
         Parameters
@@ -251,6 +289,24 @@ class Mrls:
         adapt : bool
             ``False`` only computes the prediction error: no supervision, no update (as
             when frozen).
+        fit : bool
+            ``False`` runs the supervision (the covariance reset) but fits nothing: the
+            sample carries no information (the controller's gate).
+        confirm : bool
+            The sample is informative (the controller's excitation test): when it is not
+            fitted (``fit=False``, or every error inside the dead zone) the model explains
+            it to within noise, so only the covariance is updated (eq. 38 without 37: the
+            estimate keeps its value, the confidence in it grows). Without this a model
+            that stays right keeps the covariance of its prior, and the first few samples
+            that are fitted (a plant change) move it as if nothing had been seen before
+            (measured on the non-minimum-phase paper tank with 2 mV noise: three fitted
+            samples after the valve change lost the levels).
+        dead_zone : ndarray, shape (r,), optional
+            Dead zone of this sample (output units), e.g. relative to the estimated
+            noise; the settings' ``dead_zone`` by default.
+        reset_threshold : ndarray, shape (r,), optional
+            Reset threshold of this sample (only used when the settings have one); the
+            settings' ``reset_threshold`` by default.
 
         Returns
         -------
@@ -267,9 +323,10 @@ class Mrls:
         self.updated = False
         if self.frozen or not adapt or self.samples <= self._no_fit_until:
             return e
+        self.examined += 1
         inv_thr = self._inv_threshold
         if inv_thr is not None and self.samples - self._last_reset > self.settings.reset_holdoff:
-            w = e * inv_thr
+            w = e * inv_thr if reset_threshold is None else e / reset_threshold
             ratio = abs(float(w[_idamax(w)]))
             if ratio > 1.0:
                 # The sample that reveals the change (or an outlier) is not fitted, nor
@@ -278,8 +335,19 @@ class Mrls:
                 self.reset_covariance("prediction_error", ratio)
                 self._no_fit_until = self.samples + self._skip
                 return e
-        if self._use_dead_zone and (np.abs(e) <= self._dead_zone).all():
+        if not fit and not confirm:
             return e
+        dz = self._dead_zone if dead_zone is None else dead_zone
+        e_fit = e if fit else np.zeros_like(e)
+        if fit and (dead_zone is not None or self._use_dead_zone):
+            # the dead-zone function of robust adaptive control: only the part of the
+            # error beyond the zone is fitted, nothing when every output is inside it
+            excess = np.abs(e) - dz
+            if (excess <= 0.0).all():
+                if not confirm:
+                    return e
+                fit = False  # inside the zone: the sample confirms the model
+            e_fit = np.copysign(np.maximum(excess, 0.0), e)
         Q, sigma = self._Q, self._sigma
         q = _dsymv(1.0, Q, psi)  # Q psi
         quad = _ddot(psi, q)
@@ -288,12 +356,14 @@ class Mrls:
             self.reset_covariance("numerical", quad if math.isfinite(quad) else 0.0)
             return e
         alpha = sigma / denom  # L = alpha q
-        _dger(alpha, q, e, a=self.theta, overwrite_a=1)  # (37)
+        if fit:
+            _dger(alpha, q, e_fit, a=self.theta, overwrite_a=1)  # (37)
         _dsyr(-alpha, q, a=Q, overwrite_a=1)  # (38) without 1/gamma
         self._trace_q -= alpha * _ddot(q, q)
         sigma *= self._inv_gamma
         self.updates += 1
-        self.updated = True
+        self.fits += int(fit)
+        self.updated = fit
         if self.updates % _CHECK_EVERY == 0:
             sigma = self._check(sigma)
         trace = sigma * self._trace_q
@@ -331,6 +401,7 @@ class Mrls:
             "P": self.P,
             "samples": self.samples,
             "updates": self.updates,
+            "fits": self.fits,
             "resets": self.resets,
             "trace_bound_count": self.trace_bound_count,
             "samples_since_reset": min(self.samples - self._last_reset, 10**9),
@@ -374,6 +445,7 @@ class Mrls:
         out: dict[str, object] = {"theta": theta, "P": P}
         for key in ("samples", "updates", "resets", "trace_bound_count"):
             out[key] = counter(entry(st, key, where), f"{where}.{key}")
+        out["fits"] = counter(st.get("fits", out["updates"]), f"{where}.fits")
         out["samples_since_reset"] = counter(
             st.get("samples_since_reset", 10**9), f"{where}.samples_since_reset"
         )
@@ -387,7 +459,7 @@ class Mrls:
         self._Q = P
         self._sigma = 1.0
         self._trace_q = float(np.trace(P))  # type: ignore[call-overload]
-        for key in ("samples", "updates", "resets", "trace_bound_count"):
+        for key in ("samples", "updates", "resets", "trace_bound_count", "fits"):
             setattr(self, key, v[key])
         self._last_reset = self.samples - v["samples_since_reset"]  # type: ignore[operator]
         self.trace_bounded = bool(v["trace_bounded"])

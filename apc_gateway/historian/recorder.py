@@ -363,7 +363,7 @@ class Recorder:
             if reply.state is None:
                 continue
             info = {
-                "limits": reply.state.get("limits") or {},
+                "limits": reply.state.get("signals") or {},
                 "period_s": reply.state.get("period_s"),
             }
             try:

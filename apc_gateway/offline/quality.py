@@ -9,7 +9,11 @@
 ``"robustness"`` comes from :func:`~apc_gateway.offline.robustness.run_robustness` (100
 seeded draws of plant mismatch, sensor noise and a data-sheet cold-start prior on the
 paper's tank, with the paper's valve change; MIMO-APC with and without covariance-reset
-supervision; then the same draws with a y1 transmitter fault, ``"sensor_fault": true``).
+supervision; then the same draws with a y1 transmitter fault, ``"sensor_fault": true``;
+each with the default predictor and the paper's, ``"noise_filter_s": 0.0``). The
+pseudo-scenario ``"field-behaviour"`` adds ``"field"``: the measurements of
+:mod:`~apc_gateway.offline.field` (issue 11: drift, noise gain, the noise filter's
+trade-off curve, saturation, the constraint-aware driver, simultaneous steps).
 
 Scenarios live in :data:`SCENARIOS`, a registry of ``name -> runner``; a runner takes
 ``seed``, a ``traces`` dict (or ``None``) and a ``details`` dict (or ``None``) and returns
@@ -46,8 +50,10 @@ from .comparison_drone import SCENARIO as DRONE_SCENARIO
 from .comparison_drone import SCENARIO_TUNED as DRONE_TUNED_SCENARIO
 from .comparison_tank import Scenario as TankScenario
 from .comparison_tank import full_scenarios, oscillation_band, run_comparison
+from .field_report import render_field_section
 from .robustness import DESCRIPTION_MD as ROBUSTNESS_MD
 from .robustness import run_robustness
+from .tank_report import _fmt, _tank_section, _valve_text, _verdict
 
 __all__ = [
     "PAPER_TABLE_1",
@@ -133,6 +139,21 @@ TANK_SCENARIOS: dict[str, TankScenario] = {sc.name: sc for sc in full_scenarios(
 for _sc in TANK_SCENARIOS.values():
     register_scenario(_sc.name, _tank_runner(_sc))
 
+FIELD_SCENARIO = "field-behaviour"
+"""The field measurements of :mod:`.field` (no rows: a ``"field"`` object in the JSON)."""
+
+
+def _field_runner(seed: int, traces: Traces | None, details: dict[str, Any] | None) -> list[Row]:
+    from .field import run_field  # the lab's slowest imports only when asked for
+
+    del seed, traces
+    if details is not None:
+        details.update(run_field())
+    return []
+
+
+register_scenario(FIELD_SCENARIO, _field_runner)
+
 _FIELDS = (
     "scenario",
     "controller",
@@ -170,7 +191,7 @@ def run_quality(
     robustness_draws: int | None = None,
     traces: dict[str, Traces] | None = None,
     details: dict[str, dict[str, Any]] | None = None,
-) -> dict[str, list[dict[str, Any]]]:
+) -> dict[str, Any]:
     """Run the benchmark.
 
     Parameters
@@ -195,8 +216,9 @@ def run_quality(
     Returns
     -------
     dict
-        ``{"rows": [...], "robustness": [...]}`` (module documentation); floats are plain
-        Python floats.
+        ``{"rows": [...], "robustness": [...]}`` (module documentation), plus ``"field"``
+        (:func:`~apc_gateway.offline.field.run_field`) when ``"field-behaviour"`` ran;
+        floats are plain Python floats.
 
     Raises
     ------
@@ -208,35 +230,36 @@ def run_quality(
     if unknown:
         raise KeyError(f"unknown quality scenario(s) {unknown}; known: {list(SCENARIOS)}")
     rows: list[dict[str, Any]] = []
+    field: dict[str, Any] = {}
     for name in names:
         runs: Traces | None = None if traces is None else traces.setdefault(name, {})
         info = None if details is None else details.setdefault(name, {})
+        if name == FIELD_SCENARIO:
+            info = field if info is None else info
         for row in SCENARIOS[name](seed, runs, info):
             d = row.as_dict()
             rows.append({k: (float(d[k]) if k not in _FIELDS[:3] else d[k]) for k in _FIELDS})
     if robustness_draws is None:
         robustness_draws = ROBUSTNESS_DRAWS if scenarios is None else 0
-    robustness = (
-        [
-            *run_robustness(robustness_draws, seed),
-            *run_robustness(robustness_draws, seed, sensor_fault=True),
-        ]
-        if robustness_draws > 0
-        else []
-    )
-    return {"rows": rows, "robustness": robustness}
+    robustness: list[dict[str, Any]] = []
+    if robustness_draws > 0:
+        for opts in (None, {"noise_filter_s": 0.0}):  # the default, and the paper's predictor
+            robustness += run_robustness(robustness_draws, seed, apc_options=opts)
+            robustness += run_robustness(
+                robustness_draws, seed, sensor_fault=True, apc_options=opts
+            )
+    out: dict[str, Any] = {"rows": rows, "robustness": robustness}
+    if FIELD_SCENARIO in names:
+        out["field"] = details[FIELD_SCENARIO] if details is not None else field
+    return out
 
 
 def _rows_of(result: Mapping[str, Sequence[Mapping[str, Any]]]) -> list[Row]:
     return [Row(**{k: r[k] for k in _FIELDS}) for r in result["rows"]]
 
 
-def _fmt(v: float, digits: int = 4) -> str:
-    return f"{v:.{digits}f}" if math.isfinite(v) else str(v)
-
-
 def render_results_md(
-    result: Mapping[str, Sequence[Mapping[str, Any]]],
+    result: Mapping[str, Any],
     details: Mapping[str, Mapping[str, Any]] | None = None,
 ) -> str:
     """Render a :func:`run_quality` result as the markdown of ``docs/results.md``.
@@ -254,6 +277,9 @@ def render_results_md(
         "",
     ]
     scenarios = list(dict.fromkeys(r.scenario for r in rows))
+    field = result.get("field") or (details or {}).get(FIELD_SCENARIO)
+    if field:
+        lines += render_field_section(field)  # type: ignore[arg-type]
     if DRONE_SCENARIO in scenarios:
         lines += _drone_section([r for r in rows if r.scenario == DRONE_SCENARIO])
     if DRONE_TUNED_SCENARIO in scenarios:
@@ -263,7 +289,7 @@ def render_results_md(
         )
     tank = [s for s in scenarios if s in TANK_SCENARIOS]
     if tank:
-        lines += _tank_section(rows, tank, details or {})
+        lines += _tank_section(rows, tank, details or {}, TANK_SCENARIOS)
     for scen in scenarios:
         if scen not in (DRONE_SCENARIO, DRONE_TUNED_SCENARIO) and scen not in TANK_SCENARIOS:
             lines += [
@@ -298,7 +324,7 @@ def _drone_section(rows: list[Row]) -> list[str]:
         for (axis, ctrl), v in PAPER_TABLE_1.items()
     )
     by = {(r.controller, r.output): r for r in rows}
-    checks = _target_lines(by, "MIMO-APC (paper's driver)")
+    checks = _target_lines(by, "MIMO-APC (our driver tau = 0.3 s)")
     for axis in ("x", "y"):
         pd, mpc = by.get(("pd", axis)), by.get(("mpc-oracle", axis))
         if pd and mpc:
@@ -345,15 +371,19 @@ def _drone_section(rows: list[Row]) -> list[str]:
         "### Controllers and how each was tuned",
         "",
         "- `mimo-apc`: the paper's fixed model, eqs. (43)-(47), Np = 4, first-order driver "
-        "with tau = 0.3 s per axis, no adaptation (`drone_scenario`). The paper's setting, "
-        f"not retuned here; `{DRONE_TUNED_SCENARIO}` below tunes tau by the PD's own "
+        "with tau = 0.3 s per axis, no adaptation (`drone_scenario`). tau = 0.3 s is our "
+        "setting: the paper does not give the drone's driver coefficients. It is not "
+        f"retuned here; `{DRONE_TUNED_SCENARIO}` below tunes tau by the PD's own "
         "objective and method.",
         "- `mimo-apc-adaptive`: the same controller from a prior model about 30 % wrong "
         "(`wrong_prior`: every B_i x 1.3; per axis the near-unit pole kept and the fast "
         "pole's time constant x 1.3), adaptation on: forgetting 0.995, p0 = 100, dead zone "
         "1e-4, no error-triggered resets, trace bound 10 d p0 (default). Chosen on a grid "
         "(forgetting 1 / 0.995 / 0.98 x p0 0.1 / 1 / 100 x dead zone 0 / 1e-4) for total "
-        "ISE: within 0.2 % of the grid's best, which overshoots 25 % on yaw.",
+        "ISE, re-run with this version's noise-gated adaptation: within 0.01 % of the "
+        "grid's best (forgetting 0.995, p0 = 100, no dead zone). Every grid point "
+        "overshoots 3-4.3 %: the first manoeuvre comes before the noise level is known, so "
+        "it is not fitted, and the 30 %-wrong prior flies it.",
         "- `pd`: decentralised PD (derivative on the measurement, filter N = 10), each "
         "axis tuned by `tune_pd_min_itae`: minimum ITAE of that axis' step sizes of the "
         "flight (each from rest, 12 s) subject to overshoot <= 5 %, on the same plant and "
@@ -363,7 +393,7 @@ def _drone_section(rows: list[Row]) -> list[str]:
         "after every step (sign-alternating, decaying over a few seconds on z; see the "
         "plot): the total variation of its commands over the flight, sum |u(k) - u(k-1)|, "
         "is 38 / 39 / 62 / 8 on x / y / z / yaw, against 9.5 / 9.9 / 7.1 / 4.1 for "
-        "`mimo-apc` and 27 / 26 / 20 / 16 for the oracle MPC (measured while writing this "
+        "`mimo-apc` and 26 / 26 / 19 / 16 for the oracle MPC (measured while writing this "
         "section). A plant engineer would detune it; we kept the objective the issue "
         "names.",
         f"- `mpc-oracle`: `CondensedMpc` on the true plant coefficients "
@@ -449,158 +479,6 @@ def _drone_tuned_section(tuned: list[Row], main: list[Row]) -> list[str]:
     ]
 
 
-def _tank_section(
-    rows: list[Row], names: list[str], details: Mapping[str, Mapping[str, Any]]
-) -> list[str]:
-    out = [
-        "## Quadruple tank",
-        "",
-        "Plant: the nonlinear `QuadTankModel` (Johansson 2000, the paper's eqs. (48)-(51)) "
-        "at T = 1 s, noise-free, starting at rest at the equilibrium of the set's nominal "
-        "pump voltages; pumps limited to [0, 10] V and 1 V/s for every controller. "
-        "Scenarios and controllers as documented in `apc_gateway.offline.comparison_tank` "
-        "(`full_scenarios`): setpoint steps on both levels, a valve change and a step "
-        "back. Controllers: `mimo-apc-adaptive` (prior fitted to a PRBS test on the "
-        "plant, Np = 4 unless its nominal loop is unstable, then the automatic horizon), "
-        "`siso-apc` (the same algorithm with r = s = 1 on the diagonal of the same prior: "
-        "same horizon, driver tau = 3 s, limits and adaptation), `pi` (Johansson's P- PI, "
-        "K = 3.0 / 2.7, Ti = 30 / 40 s, rescaled by the ratio of the diagonal static gains "
-        "and time constants for the other sets; back-calculation anti-windup), "
-        "`mpc-oracle` (condensed MPC on the true linearisation at the start operating "
-        "point, four levels measured, Q = 1 / V^2, R = 0.1 / V^2 on moves, horizon "
-        "ceil(6 T1 / T) samples because shorter ones kept a steady offset on the "
-        "non-minimum-phase tank, same box and move bound, offset-free by a state "
-        "disturbance estimate; its model is not updated at the valve change).",
-        "",
-        "Indices per output over the whole run (ISE, IAE, ITAE with t from 0); overshoot "
-        "the largest over that output's steps in % of the step; steady-state error the "
-        "largest mean |e| over the last 10 % of every window between events; settling "
-        "time the largest 2 %-of-step settling time over that output's steps.",
-        "",
-    ]
-    for name in names:
-        sc = TANK_SCENARIOS[name]
-        info = details.get(name, {})
-        phase = "minimum phase" if sc.minimum_phase else "non-minimum phase"
-        sc_rows = [r for r in rows if r.scenario == name]
-        out += [
-            f"### Scenario `{name}`",
-            "",
-            f"Set `{sc.params}`, start g = {sc.gamma}, {phase}, {sc.duration:g} s. Events: "
-            + "; ".join(_event_text(e) for e in sc.events)
-            + ".",
-            "",
-        ]
-        hz = info.get("horizon")
-        if hz:
-            out += [
-                (
-                    f"Horizon: Np = 4 would leave the nominal loop unstable (spectral radius "
-                    f"{hz['radius_np4']:.3f}); the automatic choice is Np = {hz['horizon']} "
-                    f"(radius {hz['radius']:.3f})."
-                    if hz["automatic"]
-                    else f"Horizon: the paper's Np = 4 (nominal closed-loop spectral radius "
-                    f"{hz['radius']:.3f})."
-                ),
-                "",
-            ]
-        settle = {
-            (d["controller"], d["output"]): d["settling_time_s"] for d in info.get("settling", [])
-        }
-        out += _tank_table(sc_rows, settle)
-        out += _tank_targets(sc, sc_rows, info)
-    return out
-
-
-def _valve_text(value: Sequence[float | None]) -> str:
-    return ", ".join(f"g{i + 1} {v:g}" for i, v in enumerate(value) if v is not None)
-
-
-def _event_text(e: Any) -> str:
-    if e.kind == "gamma":
-        return f"valve change to {_valve_text(e.value)} at {e.t:g} s"
-    parts = [f"y{i + 1}sp = {v:.2f} V" for i, v in enumerate(e.value) if v is not None]
-    return f"{', '.join(parts)} at {e.t:g} s"
-
-
-def _tank_table(rows: list[Row], settle: Mapping[tuple[str, str], float]) -> list[str]:
-    out = [
-        "| controller | output | ISE | IAE | ITAE | overshoot % | settling time s | "
-        "steady-state error |",
-        "|---|---|---|---|---|---|---|---|",
-    ]
-    for r in rows:
-        st = settle.get((r.controller, r.output))
-        out.append(
-            f"| {r.controller} | {r.output} | {_fmt(r.ise)} | {_fmt(r.iae)} | "
-            f"{_fmt(r.itae, 3)} | {_fmt(r.overshoot_pct, 2)} | "
-            f"{'-' if st is None else _fmt(st, 0)} | {r.steady_state_error:.2e} |"
-        )
-    return [*out, ""]
-
-
-def _verdict(ok: bool) -> str:
-    return "met" if ok else "missed"
-
-
-def _tank_targets(sc: TankScenario, rows: list[Row], info: Mapping[str, Any]) -> list[str]:
-    apc = [r for r in rows if r.controller == "mimo-apc-adaptive"]
-    siso = [r for r in rows if r.controller == "siso-apc"]
-    out = []
-    if apc and siso:
-        a, b = sum(r.ise for r in apc), sum(r.ise for r in siso)
-        out.append(
-            f"- Coupling: MIMO-APC total ISE {a:.4f} against the decentralised SISO-APC's "
-            f"{b:.4f} ({100 * (a - b) / b:+.1f} %; target: below: {_verdict(a < b)})."
-        )
-    if apc and sc.minimum_phase:
-        ov = max(r.overshoot_pct for r in apc)
-        sse = max(r.steady_state_error for r in apc)
-        out.append(
-            f"- Overshoot per tank {', '.join(f'{r.output} {r.overshoot_pct:.2f} %' for r in apc)}"
-            f" (target <= 5 %: {_verdict(ov <= 5.0)}); steady-state error at most "
-            f"{sse:.2e} V (target < 0.05 V, 0.5 % of the 10 V range: {_verdict(sse < 0.05)})."
-        )
-    osc = {d["controller"]: d for d in info.get("oscillation", [])}
-    if apc and not sc.minimum_phase and "mimo-apc-adaptive" in osc:
-        d = osc["mimo-apc-adaptive"]
-        sse = max(r.steady_state_error for r in apc)
-        final = d["final_error_V"]
-        out.append(
-            f"- Non-minimum phase: MIMO-APC error over the last 10 % of the run "
-            f"{final:.2e} V (target: stable tracking of both levels: "
-            f"{_verdict(math.isfinite(final) and final < 0.05)}); at the end of every window "
-            f"between events at most {sse:.2e} V, largest peak-to-peak of the error over the "
-            f"last 30 % of a window {d['band_V']:.3f} V ("
-            + (
-                "settled in every window"
-                if sse < 0.05 and d["band_V"] < 0.1
-                else "not settled in every window: still converging when the next event "
-                "comes, not a sustained oscillation if the run's end is on the setpoint"
-            )
-            + ")."
-        )
-    rec = [x for x in info.get("recovery", [])]
-    if rec:
-        out += [
-            "",
-            "Recovery after the valve change (both outputs back within 2 % of their setpoints "
-            "for good; target for the minimum-phase runs: within 3 T1 of tank 1 at the new "
-            "equilibrium):",
-            "",
-            "| controller | valve at s | back within 2 % after s | 3 T1 s | within 3 T1 | "
-            "back within 0.05 V after s | largest deviation V |",
-            "|---|---|---|---|---|---|---|",
-        ]
-        for x in rec:
-            out.append(
-                f"| {x['controller']} | {x['event_t_s']:g} | {_fmt(x['recovery_s'], 0)} | "
-                f"{3 * x['T1_s']:.0f} | {'yes' if x['within_3T1'] else 'no'} | "
-                f"{_fmt(x['recovery_0p05V_s'], 0)} | {x['max_deviation']:.3f} |"
-            )
-    return [*out, ""] if out else []
-
-
 def _robustness_section(robustness: Sequence[Mapping[str, Any]]) -> list[str]:
     out = ["## Robustness", ""]
     if not robustness:
@@ -608,17 +486,23 @@ def _robustness_section(robustness: Sequence[Mapping[str, Any]]) -> list[str]:
     out += [
         ROBUSTNESS_MD.strip(),
         "",
-        "| sweep | supervision | draws | success share | failed draws | covariance resets "
-        "(draws with one) | median worst tail error (V) | step overshoot median / max % | "
-        "draws over 5 % overshoot | fault-clearing overshoot median / max % of offset | "
-        "median IAE (V s) |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "Each sweep runs twice: with the default predictor (noise filter 1.5 T of order 4) "
+        "and with the paper's (`noise_filter_s = 0`). The filter makes the loop slower to "
+        "correct a badly wrong prior and overshoot an output step (the sensor fault's "
+        "clearing); the paper's predictor chatters on noise (55 / 63 V/V on the pumps).",
+        "",
+        "| sweep | predictor | supervision | draws | success share | failed draws | "
+        "covariance resets (draws with one) | median worst tail error (V) | step overshoot "
+        "median / max % | draws over 5 % overshoot | fault-clearing overshoot median / max % "
+        "of offset | median IAE (V s) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in robustness:
         fails = r.get("failures", [])
         sweep = "with y1 sensor fault" if r.get("sensor_fault") else "mismatch, noise, cold prior"
+        law = "paper's" if r.get("noise_filter_s") == 0.0 else "default"
         out.append(
-            f"| {sweep} | {'on' if r.get('supervision') else 'off'} | {r['draws']} | "
+            f"| {sweep} | {law} | {'on' if r.get('supervision') else 'off'} | {r['draws']} | "
             f"{100 * r['success_share']:.1f} % | "
             f"{', '.join(map(str, fails)) if fails else 'none'} | "
             f"{r.get('covariance_resets', '')} ({r.get('draws_with_reset', '')}) | "

@@ -38,6 +38,8 @@ AUDIT_KINDS: Final = frozenset(
         "mode_request_honoured",
         "setpoint_change",
         "setpoint_refused",
+        "limits_change",
+        "limits_refused",
         "acknowledged",
         "command_accepted",
         "command_rejected",
@@ -53,6 +55,8 @@ _OUTCOME: Final = {
     "mode_request_honoured": "applied",
     "setpoint_change": "applied",
     "setpoint_refused": "refused",
+    "limits_change": "applied",
+    "limits_refused": "refused",
     "acknowledged": "applied",
     "command_accepted": "accepted",
     "command_rejected": "refused",
@@ -76,6 +80,8 @@ def _what(kind: str, data: Mapping[str, Any]) -> str:
         return f"{command} {target}" if target else command
     if kind.startswith("setpoint_"):
         return f"setpoint {data.get('output', '?')}"
+    if kind.startswith("limits_"):
+        return f"limits {data.get('output', '?')}"
     if kind == "acknowledged":
         return "ack"
     return "mode"
@@ -84,7 +90,7 @@ def _what(kind: str, data: Mapping[str, Any]) -> str:
 def _old_new(kind: str, data: Mapping[str, Any]) -> tuple[Any, Any]:
     if "old" in data or "new" in data:
         return data.get("old"), data.get("new")
-    if kind in ("mode_change", "setpoint_change"):
+    if kind in ("mode_change", "setpoint_change", "limits_change"):
         return data.get("from"), data.get("to")
     if kind in ("mode_request_refused", "mode_request_honoured"):
         return data.get("current"), data.get("requested", data.get("value"))
@@ -123,7 +129,7 @@ def audit_record(
         "loop": loop,
         "time": time,
         "kind": kind,
-        "who": data.get("who", "unknown"),
+        "who": data.get("who", data.get("source", "unknown")),
         "what": _what(kind, data),
         "old": old,
         "new": new,

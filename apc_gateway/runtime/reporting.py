@@ -45,6 +45,11 @@ def telemetry_record(loop: ControlLoop, have_reading: bool) -> dict[str, Any]:
         "resets": diag.resets if diag else 0,
         "latency_ms": st.latency_ms,
         "overruns": st.overruns,
+        "noise_std": (
+            dict(zip(outputs, (_num(v) for v in ctrl.noise_std), strict=True))
+            if ctrl is not None
+            else {}
+        ),
     }
 
 
@@ -91,6 +96,9 @@ def snapshot(loop: ControlLoop) -> dict[str, Any]:
         "last_error": st.last_error,
         "faults": {k: v[0] for k, v in loop.faults.active.items()},
         "latched": dict(st.latched),
+        "setpoints_requested": loop.setpoints.as_dict(),
+        "limits": loop.limits.as_dict(),
+        "clamped": dict(zip(loop.plan.outputs, loop.limits.clamped.tolist(), strict=True)),
         "prediction_band": dict(
             zip(loop.plan.outputs, loop.measurements.band.scale.tolist(), strict=True)
         ),
@@ -105,7 +113,7 @@ def snapshot(loop: ControlLoop) -> dict[str, Any]:
             "enabled": loop.commands is not None,
             "allowed_modes": list(loop.config.telemetry.commands.allowed_modes),
         },
-        "limits": _limits(loop),
+        "signals": _limits(loop),
     }
     if loop.controller is not None:
         model = loop.controller.model
