@@ -62,7 +62,12 @@ async def test_tank_tracks_setpoint_steps_and_publishes_telemetry(subscribers, t
     kinds = [e["kind"] for e in events.records]
     assert "mode_change" in kinds
     change = next(e for e in events.records if e["kind"] == "mode_change")
-    assert change["data"] == {"from": "MONITOR", "to": "AUTO", "reason": "operator request"}
+    assert change["data"] == {
+        "from": "MONITOR",
+        "to": "AUTO",
+        "reason": "operator request",
+        "who": "PLC register",
+    }
 
 
 async def test_drone_flies_four_waypoints():
