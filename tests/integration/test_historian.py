@@ -16,7 +16,7 @@ import time
 from pathlib import Path
 
 import pytest
-from conftest import CONFIGS, emulator, free_port, loop_config, plant_time, until
+from conftest import CONFIGS, Subscriber, emulator, free_port, loop_config, plant_time, until
 
 from apc_gateway.app import LoopSpec, run_service
 from apc_gateway.datafile import read_datafile
@@ -72,8 +72,6 @@ def run(backends, tmp_path_factory):
 async def _scenario(backends, logs: Path):
     zport = free_port()
     ep = f"tcp/127.0.0.1:{zport}"
-    from conftest import Subscriber
-
     procs: dict[str, subprocess.Popen[bytes]] = {}
     args = {k: v for k, v in backends.items() if isinstance(v, list)}
     stop = asyncio.Event()
