@@ -99,18 +99,21 @@ def _tank_file(tmp_path: Path, modbus: int, extra: str = "") -> Path:
 
 def _auto_then_sigterm(gw: subprocess.Popen[str], control: int) -> dict:
     """Put the loop in AUTO, let it pump, SIGTERM it; return the values before the stop."""
+    def status() -> dict:
+        return _control(control, {"status": True})["status"]
+
     try:
+        # the emulator is shared by the module's tests: wait for *this* gateway's heartbeat
+        # to move twice (a previous gateway's last value stays in the register)
+        beats = {status()["values"]["heartbeat"]}
         _wait(
-            lambda: _control(control, {"status": True})["status"]["heartbeat_armed"],
+            lambda: beats.add(status()["values"]["heartbeat"]) or len(beats) >= 3,
             20,
-            "the gateway's first heartbeat",
+            "this gateway's heartbeat",
         )
         _control(control, {"write": {"mode_request": 2}})
-        _wait(
-            lambda: _control(control, {"status": True})["status"]["plant_time"] > 60,
-            20,
-            "some cycles in AUTO",
-        )
+        t0 = status()["plant_time"]
+        _wait(lambda: status()["plant_time"] > t0 + 60, 20, "some cycles in AUTO")
         values = _control(control, {"status": True})["status"]["values"]
         assert values["mode_request"] == 2
         assert values["v1"] > 0.5  # the controller is pumping
