@@ -31,7 +31,7 @@ from apc_gateway.telemetry.base import NullSink, TelemetrySink
 
 from .audit import audit_record, command_who, log_audit
 from .clock import Clock, MonotonicClock
-from .commands import AckCommand, CommandInbox, LimitsCommand, ModeCommand, SetpointCommand
+from .commands import CommandInbox
 from .controller_factory import build_controller
 from .fault_book import FaultBook
 from .guard import ends_task
@@ -40,6 +40,7 @@ from .loop_state import LoopPersistence
 from .measurements import Measurements
 from .mode_register import ModeRegister
 from .modes import Mode, ModeMachine
+from .operator_commands import apply_commands
 from .plan import SignalPlan
 from .reporting import snapshot, telemetry_record
 from .schedule import PeriodicSchedule
@@ -184,7 +185,7 @@ class ControlLoop:
             {"time": now, "kind": kind, "severity": severity, "message": message, "data": payload},
         )
 
-    def _set_mode(
+    def set_mode(
         self, mode: Mode, reason: str, *, planned: bool = False, who: str | None = None
     ) -> None:
         """Change mode; an automatic change (not requested, not planned) is a WARNING.
@@ -246,7 +247,7 @@ class ControlLoop:
                     _log.exception("%s: unexpected error in the cycle", self.name)
                     self.faults.raise_("internal", f"internal error: {exc!r}"[:300])
                     self.modes.mode = Mode.HOLD
-                    self._set_mode(Mode.HOLD, "internal error")
+                    self.set_mode(Mode.HOLD, "internal error")
                     self._gap = True
                 finished = self.clock.now()
                 overruns = schedule.overruns
@@ -301,10 +302,10 @@ class ControlLoop:
         self._handle_mode_register(reading, good)
         self.setpoints.read_registers(reading, writes, st.mode != Mode.MONITOR)
         self.limits.read_registers(reading, writes, st.mode != Mode.MONITOR)
-        self._publish_setpoints()
+        self.publish_setpoints()
         changed, reason = self.modes.observe(inputs_good=good, comm_ok=True)
         if changed:
-            self._set_mode(self.modes.mode, reason)
+            self.set_mode(self.modes.mode, reason)
             self.mode_register.assert_next = True
         u = self._act(reading, y, bad, writes)
         self.mode_register.stage(writes, self.plan.mode, st.mode)
@@ -340,7 +341,7 @@ class ControlLoop:
         else:
             changed, reason = self.modes.write_failed()
         if changed:
-            self._set_mode(self.modes.mode, reason)
+            self.set_mode(self.modes.mode, reason)
         self.mode_register.link_lost()
         # the plant's inputs are unknown while the link is down (the PLC may have shed):
         # the histories restart from measured data
@@ -446,58 +447,14 @@ class ControlLoop:
             reading.get(self.plan.mode), self.modes, inputs_good=good
         )
         if mode is not None:
-            self._set_mode(mode, reason)
+            self.set_mode(mode, reason)
 
     # --------------------------------------------- operator commands (runtime.commands)
     def _apply_commands(self) -> None:
-        """Apply the commands accepted since the last cycle, oldest first."""
-        assert self.commands is not None
-        for accepted in self.commands.drain():
-            cmd = accepted.command
-            if isinstance(cmd, ModeCommand):  # the PLC mode register's path
-                changed, reason = self.modes.request(cmd.mode, inputs_good=self.status.inputs_good)
-                if changed:
-                    self._set_mode(
-                        cmd.mode,
-                        "operator request (command)",
-                        who=command_who(cmd.by, accepted.source or None),
-                    )
-                    self.mode_register.assert_next = True  # show it in the PLC's register
-                    self.commands.applied(accepted, f"mode is {cmd.mode.name}")
-                elif cmd.mode == self.status.mode:
-                    self.commands.applied(accepted, reason)
-                else:
-                    self.commands.not_applied(accepted, reason)
-            elif isinstance(cmd, SetpointCommand):
-                text = self.setpoints.command(
-                    cmd.index, cmd.value, who=command_who(cmd.by, accepted.source or None)
-                )
-                self._publish_setpoints()
-                self.commands.applied(accepted, f"{text} (until its PLC register changes)")
-            elif isinstance(cmd, LimitsCommand):
-                ok, text = self.limits.request(cmd.index, cmd.low, cmd.high, "command")
-                if ok:
-                    self._publish_setpoints()
-                    self.commands.applied(accepted, text)
-                else:
-                    self.commands.not_applied(accepted, text)
-            elif isinstance(cmd, AckCommand):
-                released = self.acknowledge(
-                    cmd.output,
-                    "command",
-                    who=command_who(cmd.by, accepted.source or None),
-                    rid=cmd.id,
-                )
-                self.commands.applied(accepted, f"released: {', '.join(released) or 'none'}")
-            elif self.controller is None:
-                self.commands.not_applied(
-                    accepted, "no controller yet (it starts from the initial covariance)"
-                )
-            else:
-                self.controller.request_covariance_reset()
-                self.commands.applied(accepted, "covariance reset requested")
+        """Apply the commands accepted since the last cycle (:mod:`.operator_commands`)."""
+        apply_commands(self)
 
-    def _publish_setpoints(self) -> None:
+    def publish_setpoints(self) -> None:
         """Status shows the setpoints the controller tracks: clamped into the limits."""
         clamped = self.limits.clamp(self.setpoints.values)
         self.status.ysp = dict(zip(self.plan.outputs, clamped.tolist(), strict=True))
@@ -669,9 +626,7 @@ class ControlLoop:
             try:
                 await self._guarded("write", self.adapter.write(writes))
                 if on_stop != "keep":
-                    self._set_mode(
-                        Mode[on_stop], "gateway stopping: loop handed back", planned=True
-                    )
+                    self.set_mode(Mode[on_stop], "gateway stopping: loop handed back", planned=True)
                 _log.info("%s: stop: wrote %s", self.name, _describe(writes, self.plan.mode))
             except (FieldbusError, ValueError) as exc:
                 _log.error("%s: stop: could not hand the loop back: %s", self.name, exc)
