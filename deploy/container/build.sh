@@ -51,23 +51,9 @@ while [ $# -gt 0 ]; do
   shift
 done
 
-if [ -z "$engine" ]; then
-  if command -v podman >/dev/null 2>&1; then
-    engine=podman
-  elif command -v docker >/dev/null 2>&1; then
-    engine=docker
-  else
-    die "no container engine found: apt-get install podman (or docker.io)"
-  fi
-fi
-case "$engine" in
-  podman | docker) ;;
-  *) die "--engine must be podman or docker, got '$engine'" ;;
-esac
-if ! command -v "$engine" >/dev/null 2>&1; then
-  [ "$engine" = docker ] && die "docker not found: apt-get install docker.io (or use podman)"
-  die "$engine not found: apt-get install $engine"
-fi
+# shellcheck source=engine.sh
+. "$(dirname "$0")/engine.sh"
+pick_engine
 [ -f "$root/pyproject.toml" ] && [ -d "$root/apc_gateway" ] ||
   die "$root is not an apc-gateway checkout (no pyproject.toml / apc_gateway/)"
 

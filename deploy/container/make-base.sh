@@ -45,23 +45,9 @@ while [ $# -gt 0 ]; do
   shift
 done
 
-if [ -z "$engine" ]; then
-  if command -v podman >/dev/null 2>&1; then
-    engine=podman
-  elif command -v docker >/dev/null 2>&1; then
-    engine=docker
-  else
-    die "no container engine found: apt-get install podman (or docker.io)"
-  fi
-fi
-case "$engine" in
-  podman | docker) ;;
-  *) die "--engine must be podman or docker, got '$engine'" ;;
-esac
-if ! command -v "$engine" >/dev/null 2>&1; then
-  [ "$engine" = docker ] && die "docker not found: apt-get install docker.io (or use podman)"
-  die "$engine not found: apt-get install $engine"
-fi
+# shellcheck source=engine.sh
+. "$(dirname "$0")/engine.sh"
+pick_engine
 [ "$(id -u)" -eq 0 ] || die "debootstrap needs root: run as root (sudo $0 ...)"
 command -v debootstrap >/dev/null 2>&1 || die "debootstrap not found: apt-get install debootstrap"
 
