@@ -11,6 +11,8 @@
 ``apc-gateway events [SITE/LOOP]`` recent events the gateways still buffer
 ``apc-gateway historian``         record every loop's telemetry and events (SQLite, PostgreSQL)
 ``apc-gateway export SITE/LOOP``  a loop's history as a data file (CSV with units)
+``apc-gateway hmi``               the web HMI (overview, faceplates, alarms, audit log)
+``apc-gateway hmi-user add NAME`` the HMI's users file (roles, hashed passwords)
 ``apc-gateway simulate``          offline closed loop against in-process plant models
 ``apc-gateway bench controller``  time one adaptive MIMO-APC step (and a reference MPC)
 
@@ -173,6 +175,9 @@ def _build_parser() -> argparse.ArgumentParser:
     from apc_gateway.historian.cli import add_historian_parsers
 
     add_historian_parsers(sub)
+    from apc_gateway.hmi.cli import add_hmi_parsers
+
+    add_hmi_parsers(sub)
 
     sim = sub.add_parser(
         "simulate",
@@ -785,6 +790,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             historian_cli.run_historian if args.command == "historian" else historian_cli.run_export
         )
         return run(args)
+    if args.command in ("hmi", "hmi-user"):
+        from apc_gateway.hmi import cli as hmi_cli
+
+        return (hmi_cli.run_hmi if args.command == "hmi" else hmi_cli.run_hmi_user)(args)
     if args.command in ("cmd", "status", "events"):
         from apc_gateway.console import cli as console_cli
 
