@@ -56,7 +56,7 @@ from .fleet import FleetHub
 from .history import History, HistoryError, trend_point
 from .journal import alarm_id
 
-__all__ = ["MAX_STREAMS", "build_app"]
+__all__ = ["MAX_STREAMS", "ROUTES", "build_app"]
 
 _log = logging.getLogger(__name__)
 
@@ -423,6 +423,31 @@ async def ack_alarms(request: Request, who: Caller, body: dict[str, Any]) -> Res
 
 
 # -------------------------------------------------------------------------- app
+ROUTES: Final = (
+    ("/login", login_page, ["GET"]),
+    ("/login", login, ["POST"]),
+    ("/logout", logout, ["POST"]),
+    ("/", overview_page, ["GET"]),
+    ("/loop/{site}/{loop}", faceplate_page, ["GET"]),
+    ("/audit", audit_page, ["GET"]),
+    ("/static/{name}", static_file, ["GET"]),
+    ("/api/session", session_info, ["GET"]),
+    ("/api/fleet", fleet, ["GET"]),
+    ("/api/alarms", alarms, ["GET"]),
+    ("/api/loops/{site}/{loop}", loop_detail, ["GET"]),
+    ("/api/loops/{site}/{loop}/history", loop_history, ["GET"]),
+    ("/api/audit", audit_log, ["GET"]),
+    ("/api/stream", stream, ["GET"]),
+    ("/api/loops/{site}/{loop}/mode", set_mode, ["POST"]),
+    ("/api/loops/{site}/{loop}/setpoint", set_setpoint, ["POST"]),
+    ("/api/loops/{site}/{loop}/limits", set_limits, ["POST"]),
+    ("/api/loops/{site}/{loop}/ack", ack_measurements, ["POST"]),
+    ("/api/loops/{site}/{loop}/reset-covariance", reset_covariance, ["POST"]),
+    ("/api/alarms/ack", ack_alarms, ["POST"]),
+)
+"""Every route: (path, endpoint, methods)."""
+
+
 def build_app(
     auth: AuthContext, hub: FleetHub, history: History, *, hsts: bool = False
 ) -> Starlette:
@@ -436,30 +461,10 @@ def build_app(
         finally:
             await hub.stop()
 
-    routes = [
-        Route("/login", login_page, methods=["GET"]),
-        Route("/login", login, methods=["POST"]),
-        Route("/logout", logout, methods=["POST"]),
-        Route("/", overview_page, methods=["GET"]),
-        Route("/loop/{site}/{loop}", faceplate_page, methods=["GET"]),
-        Route("/audit", audit_page, methods=["GET"]),
-        Route("/static/{name}", static_file, methods=["GET"]),
-        Route("/api/session", session_info, methods=["GET"]),
-        Route("/api/fleet", fleet, methods=["GET"]),
-        Route("/api/alarms", alarms, methods=["GET"]),
-        Route("/api/loops/{site}/{loop}", loop_detail, methods=["GET"]),
-        Route("/api/loops/{site}/{loop}/history", loop_history, methods=["GET"]),
-        Route("/api/audit", audit_log, methods=["GET"]),
-        Route("/api/stream", stream, methods=["GET"]),
-        Route("/api/loops/{site}/{loop}/mode", set_mode, methods=["POST"]),
-        Route("/api/loops/{site}/{loop}/setpoint", set_setpoint, methods=["POST"]),
-        Route("/api/loops/{site}/{loop}/limits", set_limits, methods=["POST"]),
-        Route("/api/loops/{site}/{loop}/ack", ack_measurements, methods=["POST"]),
-        Route("/api/loops/{site}/{loop}/reset-covariance", reset_covariance, methods=["POST"]),
-        Route("/api/alarms/ack", ack_alarms, methods=["POST"]),
-    ]
     app = Starlette(
-        routes=routes, middleware=[Middleware(SecurityHeaders, hsts=hsts)], lifespan=lifespan
+        routes=[Route(path, fn, methods=methods) for path, fn, methods in ROUTES],
+        middleware=[Middleware(SecurityHeaders, hsts=hsts)],
+        lifespan=lifespan,
     )
     app.state.auth = auth
     app.state.hub = hub
