@@ -12,7 +12,8 @@ import subprocess
 import sys
 import tempfile
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 from urllib.parse import urlencode
@@ -285,3 +286,54 @@ def close_context(ctx: Any) -> None:
         ctx.close()
     finally:
         shutil.rmtree(ctx._apc_profile, ignore_errors=True)
+
+
+@contextmanager
+def running_fleet(
+    tmp: Path, speed: float, users: dict[str, tuple[str, str]], *, login: tuple[str, str]
+) -> Iterator[dict[str, Any]]:
+    """Two tank emulators, one gateway running loops lab/tank1 and lab/tank2, a historian
+    and an HMI, all on 127.0.0.1; yields once the HMI shows both loops alive.
+
+    Yields ``{"port": hmi port, "procs": Procs, "control": {emu: (modbus, control)},
+    "tmp": tmp}``; every process is stopped on the way out.
+    """
+    procs = Procs(tmp)
+    try:
+        ports = {name: emulator(procs, name, speed) for name in ("emu1", "emu2")}
+        zport = free_port()
+        files = [
+            tank_file(tmp, "tank1", ports["emu1"][0], zport),
+            tank_file(tmp, "tank2", ports["emu2"][0], zport),
+        ]
+        for name in ports:
+            wait_emulator(procs, name)
+        endpoint = f"tcp/127.0.0.1:{zport}"
+        procs.start(
+            "gateway",
+            *("-m", "apc_gateway.cli", "run", *map(str, files)),
+            *("--speed", str(speed), "--state-dir", str(tmp / "state")),
+        )
+        db = tmp / "historian.sqlite"
+        procs.start(
+            "historian",
+            *("-m", "apc_gateway.cli", "historian", "--db", str(db), "--connect", endpoint),
+            *("--stats-every", "3600"),
+        )
+        wait(db.exists, 20, "the historian's database", lambda: procs.log("historian"))
+        path = users_file(tmp / "users.json", users)
+        port = hmi(procs, path, tmp / "hmi-state", "--connect", endpoint, "--db", str(db))
+        api = Http(port)
+        api.login(*login)
+        wait(
+            lambda: (
+                {(r["loop"], r["alive"]) for r in api.json("/api/fleet")["loops"]}
+                == {("tank1", True), ("tank2", True)}
+            ),
+            30,
+            "both loops in the HMI",
+            lambda: (api.json("/api/fleet"), procs.log("gateway")[-2000:]),
+        )
+        yield {"port": port, "procs": procs, "control": ports, "tmp": tmp}
+    finally:
+        procs.stop_all()

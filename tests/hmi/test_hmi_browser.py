@@ -1,8 +1,8 @@
 """The web HMI in a real browser (Playwright driving Debian's chromium) against a running
 gateway with two tank loops, their emulators and a historian, all processes on 127.0.0.1.
 
-Skipped, with the reason, only when the `playwright` package or the `chromium` binary is
-missing (`.ci/run` installs chromium with apt-get as root).
+Skipped, with the reason, only when the `chromium` binary is missing (`.ci/run` installs
+it with apt-get as root); Playwright drives it through ``executable_path``, no download.
 """
 
 from __future__ import annotations
@@ -12,18 +12,11 @@ import time
 import pytest
 from hmi_procs import (
     Http,
-    Procs,
     browser_context,
     chromium_or_skip,
     close_context,
     control,
-    emulator,
-    free_port,
-    hmi,
-    tank_file,
-    users_file,
-    wait,
-    wait_emulator,
+    running_fleet,
 )
 
 SPEED = 20.0
@@ -34,47 +27,11 @@ USERS = {"ann": ("operator", "operator-pass"), "vic": ("viewer", "viewer-pass1")
 def plant(tmp_path_factory):
     exe = chromium_or_skip()
     tmp = tmp_path_factory.mktemp("hmi-browser")
-    procs = Procs(tmp)
-    try:
-        ports = {name: emulator(procs, name, SPEED) for name in ("emu1", "emu2")}
-        zport = free_port()
-        files = [
-            tank_file(tmp, "tank1", ports["emu1"][0], zport),
-            tank_file(tmp, "tank2", ports["emu2"][0], zport),
-        ]
-        for name in ports:
-            wait_emulator(procs, name)
-        endpoint = f"tcp/127.0.0.1:{zport}"
-        procs.start(
-            "gateway",
-            *("-m", "apc_gateway.cli", "run", *map(str, files)),
-            *("--speed", str(SPEED), "--state-dir", str(tmp / "state")),
-        )
-        db = tmp / "historian.sqlite"
-        procs.start(
-            "historian",
-            *("-m", "apc_gateway.cli", "historian", "--db", str(db), "--connect", endpoint),
-            *("--stats-every", "3600"),
-        )
-        wait(db.exists, 20, "the historian's database", lambda: procs.log("historian"))
-        users = users_file(tmp / "users.json", USERS)
-        port = hmi(procs, users, tmp / "hmi-state", "--connect", endpoint, "--db", str(db))
-        api = Http(port)
-        api.login("ann", "operator-pass")
-        wait(
-            lambda: (
-                {(r["loop"], r["alive"]) for r in api.json("/api/fleet")["loops"]}
-                == {("tank1", True), ("tank2", True)}
-            ),
-            30,
-            "both loops in the HMI",
-            lambda: (api.json("/api/fleet"), procs.log("gateway")[-2000:]),
-        )
-        yield {"exe": exe, "port": port, "procs": procs, "control": ports, "tmp": tmp}
-    finally:
-        procs.stop_all()
-        for name in ("gateway", "historian", "hmi"):
-            assert "Traceback" not in procs.log(name), procs.log(name)
+    with running_fleet(tmp, SPEED, USERS, login=("ann", "operator-pass")) as fleet:
+        yield {"exe": exe, **fleet}
+    # every process has stopped: none of them died with a traceback, starting or stopping
+    for name in ("gateway", "historian", "hmi"):
+        assert "Traceback" not in fleet["procs"].log(name), fleet["procs"].log(name)
 
 
 def _login(page, base: str, user: str, password: str) -> None:
