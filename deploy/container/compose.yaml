@@ -83,8 +83,8 @@ services:
   historian:
     <<: *image
     # Records the gateway's telemetry and events into the historian-data volume (SQLite,
-    # WAL); `apc-gateway export` reads it (docs/historian.md). The HMI service (planned)
-    # goes beside it.
+    # WAL); `apc-gateway export` reads it (docs/historian.md); the `hmi` service draws its
+    # trends from it.
     entrypoint: ["apc-gateway"]
     command:
       - historian
@@ -111,6 +111,59 @@ services:
     stop_grace_period: 20s
     restart: unless-stopped
 
+  hmi:
+    <<: *image
+    # The web HMI (docs/hmi.md), in the `hmi` profile because it needs two things from you
+    # in deploy/container/hmi/ (the directory is mounted read-only):
+    #   apc-gateway hmi-user add ann --role operator --users deploy/container/hmi/hmi-users.json
+    #   openssl req -x509 -newkey ec -pkeyopt ec_paramgen_curve:P-256 -nodes -days 365 \
+    #     -subj /CN=localhost -keyout deploy/container/hmi/tls.key -out deploy/container/hmi/tls.crt
+    # (files readable by UID 10001). Inside its container the HMI listens on 0.0.0.0,
+    # which it refuses without TLS; the host sees it on its loopback only:
+    #   podman-compose -p apc-gateway-demo -f deploy/container/compose.yaml --profile hmi up -d
+    #   https://127.0.0.1:8443/   (APC_HMI_PORT)
+    profiles: ["hmi"]
+    entrypoint: ["apc-gateway"]
+    command:
+      - hmi
+      - --users
+      - /etc/apc-gateway/hmi/hmi-users.json
+      - --listen
+      - 0.0.0.0:8443
+      - --cert
+      - /etc/apc-gateway/hmi/tls.crt
+      - --key
+      - /etc/apc-gateway/hmi/tls.key
+      - --connect
+      - tcp/gateway:7447
+      - --db
+      - /var/lib/apc-historian/historian.sqlite
+      - --state-dir
+      - /var/lib/apc-hmi
+    volumes:
+      - ./hmi:/etc/apc-gateway/hmi:ro
+      - historian-data:/var/lib/apc-historian
+      - hmi-state:/var/lib/apc-hmi
+    depends_on:
+      historian:
+        condition: service_started
+    healthcheck:
+      test: python -c 'import ssl, urllib.request as u; u.urlopen("https://127.0.0.1:8443/login", timeout=3, context=ssl._create_unverified_context())'
+      interval: 30s
+      timeout: 5s
+      retries: 3
+      start_period: 20s
+    ports:
+      - "127.0.0.1:${APC_HMI_PORT:-8443}:8443"
+    read_only: true
+    tmpfs:
+      - /tmp
+    cap_drop: [ALL]
+    security_opt: ["no-new-privileges:true"]
+    stop_grace_period: 20s
+    restart: unless-stopped
+
 volumes:
   gateway-state: {}
   historian-data: {}
+  hmi-state: {}
