@@ -223,7 +223,9 @@ def create_client_certificate(
     if not overwrite:
         for p in (cert_path, key_path):
             if p.exists():
-                raise FileExistsError(f"{p} exists (pass overwrite to replace it)")
+                exc = FileExistsError(f"{p} exists (pass overwrite=True to replace it)")
+                exc.filename = str(p)
+                raise exc
     key = rsa.generate_private_key(public_exponent=65537, key_size=_KEY_SIZE)
     subject = x509.Name(
         [

@@ -26,8 +26,11 @@ import argparse
 import json
 import logging
 import sys
+import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
+
+from apc_gateway.scenarios import help_epilog, names_for, unknown_scenario_message
 
 __all__ = ["main"]
 
@@ -182,6 +185,8 @@ def _build_parser() -> argparse.ArgumentParser:
     sim = sub.add_parser(
         "simulate",
         help="offline closed loop: a loop file against an in-process plant model",
+        epilog=help_epilog(),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     sim.add_argument(
         "config",
@@ -197,7 +202,9 @@ def _build_parser() -> argparse.ArgumentParser:
         "without: drone, arx or all)",
     )
     sim.add_argument(
-        "--scenario", help="shipped scenario name (apc_gateway/scenarios/NAME.toml) or a file"
+        "--scenario",
+        metavar="NAME",
+        help="a simulate scenario of the list below, or a scenario file (.toml)",
     )
     sim.add_argument("--report", type=Path, help="write a Markdown report and a PNG plot here")
     sim.add_argument("--json", action="store_true", help="print one JSON object")
@@ -208,7 +215,12 @@ def _build_parser() -> argparse.ArgumentParser:
     ctrl.add_argument("--samples", type=_positive_int, default=5000, help="timed steps per case")
     ctrl.add_argument("--no-mpc", action="store_true", help="skip the OSQP reference MPC")
     ctrl.add_argument("--json", action="store_true", help="print one JSON object")
-    quality = bsub.add_parser("quality", help="control quality against the baselines")
+    quality = bsub.add_parser(
+        "quality",
+        help="control quality against the baselines",
+        epilog=help_epilog(),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     quality.add_argument("--json", action="store_true", help="print one JSON object")
     quality.add_argument(
         "--write-results",
@@ -226,7 +238,8 @@ def _build_parser() -> argparse.ArgumentParser:
         "--scenario",
         action="append",
         metavar="NAME",
-        help="run only this scenario (repeatable; default all; the sweep then needs --draws)",
+        help="run only this bench quality scenario of the list below (repeatable; default "
+        "all; the sweep then needs --draws)",
     )
     quality.add_argument(
         "--draws",
@@ -258,6 +271,11 @@ def _cmd_simulate_config(args: argparse.Namespace) -> int:
 
     if args.scenario is None:
         print("apc-gateway simulate: a loop file needs --scenario NAME", file=sys.stderr)
+        return 2
+    is_file = args.scenario.endswith(".toml") or Path(args.scenario).exists()
+    if not is_file and args.scenario not in names_for("simulate"):
+        message = unknown_scenario_message(args.scenario, "simulate")
+        print(f"apc-gateway simulate: {message}", file=sys.stderr)
         return 2
     try:
         cfg = load_loop_config(args.config)
@@ -454,6 +472,10 @@ def _cmd_certs(args: argparse.Namespace) -> int:
             days=args.days,
             overwrite=args.force,
         )
+    except FileExistsError as exc:
+        message = f"{exc.filename} exists (add --force to replace it)"
+        print(f"apc-gateway certs: {message}", file=sys.stderr)
+        return 2
     except (OSError, ValueError) as exc:
         print(f"apc-gateway certs: {exc}", file=sys.stderr)
         return 2
@@ -679,11 +701,8 @@ def _cmd_bench_quality(args: argparse.Namespace) -> int:
 
     unknown = [n for n in args.scenario or () if n not in SCENARIOS]
     if unknown:
-        print(
-            f"apc-gateway bench quality: --scenario: unknown {', '.join(unknown)}; "
-            f"known: {', '.join(SCENARIOS)}",
-            file=sys.stderr,
-        )
+        message = unknown_scenario_message(unknown[0], "bench quality")
+        print(f"apc-gateway bench quality: {message}", file=sys.stderr)
         return 2
     scenarios = list(dict.fromkeys(args.scenario)) if args.scenario else None
     try:  # fail before the long run, not after it
@@ -696,7 +715,14 @@ def _cmd_bench_quality(args: argparse.Namespace) -> int:
         return 2
     traces: dict | None = {} if args.report is not None else None
     details: dict = {}
-    result = run_quality(scenarios, robustness_draws=args.draws, traces=traces, details=details)
+    started = time.monotonic()
+
+    def progress(line: str) -> None:
+        print(f"[{time.monotonic() - started:6.0f} s] {line}", file=sys.stderr, flush=True)
+
+    result = run_quality(
+        scenarios, robustness_draws=args.draws, traces=traces, details=details, progress=progress
+    )
     markdown = render_results_md(result, details)
     try:
         if args.report is not None and traces is not None:

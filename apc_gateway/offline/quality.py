@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from typing import Any
 
@@ -191,6 +192,7 @@ def run_quality(
     robustness_draws: int | None = None,
     traces: dict[str, Traces] | None = None,
     details: dict[str, dict[str, Any]] | None = None,
+    progress: Callable[[str], None] | None = None,
 ) -> dict[str, Any]:
     """Run the benchmark.
 
@@ -212,6 +214,9 @@ def run_quality(
     details : dict, optional
         Filled with ``scenario -> details`` (module documentation) for
         :func:`render_results_md`; not part of the JSON result.
+    progress : callable, optional
+        Called with one line of text when a scenario or a sweep starts and ends (the
+        command line prints them on stderr).
 
     Returns
     -------
@@ -229,25 +234,40 @@ def run_quality(
     unknown = [n for n in names if n not in SCENARIOS]
     if unknown:
         raise KeyError(f"unknown quality scenario(s) {unknown}; known: {list(SCENARIOS)}")
+    say = progress or (lambda line: None)
     rows: list[dict[str, Any]] = []
     field: dict[str, Any] = {}
-    for name in names:
+    for i, name in enumerate(names, 1):
         runs: Traces | None = None if traces is None else traces.setdefault(name, {})
         info = None if details is None else details.setdefault(name, {})
         if name == FIELD_SCENARIO:
             info = field if info is None else info
+        say(f"scenario {i}/{len(names)} {name} ...")
+        start = time.monotonic()
         for row in SCENARIOS[name](seed, runs, info):
             d = row.as_dict()
             rows.append({k: (float(d[k]) if k not in _FIELDS[:3] else d[k]) for k in _FIELDS})
+        say(f"scenario {i}/{len(names)} {name} done in {time.monotonic() - start:.0f} s")
     if robustness_draws is None:
         robustness_draws = ROBUSTNESS_DRAWS if scenarios is None else 0
     robustness: list[dict[str, Any]] = []
     if robustness_draws > 0:
-        for opts in (None, {"noise_filter_s": 0.0}):  # the default, and the paper's predictor
-            robustness += run_robustness(robustness_draws, seed, apc_options=opts)
-            robustness += run_robustness(
-                robustness_draws, seed, sensor_fault=True, apc_options=opts
-            )
+        sweeps = [
+            (opts, fault) for opts in (None, {"noise_filter_s": 0.0}) for fault in (False, True)
+        ]  # the default and the paper's predictor, each without and with a sensor fault
+        for j, (opts, fault) in enumerate(sweeps, 1):
+            what = f"robustness sweep {j}/{len(sweeps)} ({robustness_draws} draws"
+            what += ", sensor fault" if fault else ""
+            what += ", paper's predictor)" if opts else ")"
+            say(f"{what} ...")
+            start = time.monotonic()
+            if fault:
+                robustness += run_robustness(
+                    robustness_draws, seed, sensor_fault=True, apc_options=opts
+                )
+            else:
+                robustness += run_robustness(robustness_draws, seed, apc_options=opts)
+            say(f"{what} done in {time.monotonic() - start:.0f} s")
     out: dict[str, Any] = {"rows": rows, "robustness": robustness}
     if FIELD_SCENARIO in names:
         out["field"] = details[FIELD_SCENARIO] if details is not None else field
