@@ -12,6 +12,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+import os
 import signal
 import time
 from collections.abc import Callable, Sequence
@@ -33,7 +34,16 @@ from apc_gateway.runtime.plan import (
 )
 from apc_gateway.telemetry.base import NullSink, TelemetrySink
 
-__all__ = ["LoopSpec", "build_adapter", "build_sinks", "run_service", "state_path_for"]
+__all__ = [
+    "SOURCE_TREE_MARKERS",
+    "LoopSpec",
+    "build_adapter",
+    "build_sinks",
+    "default_state_dir",
+    "run_service",
+    "source_tree_of",
+    "state_path_for",
+]
 
 _log = logging.getLogger(__name__)
 
@@ -185,15 +195,63 @@ def build_sinks(
     return by_loop
 
 
+SOURCE_TREE_MARKERS: tuple[str, ...] = (".git", "pyproject.toml")
+"""A directory holding one of these is a source checkout (not a place for run-time state)."""
+
+
+def default_state_dir() -> Path:
+    """The default state directory, also the HMI's and the historian's.
+
+    ``$STATE_DIRECTORY`` (systemd), else ``$XDG_STATE_HOME/apc-gateway``
+    (``~/.local/state/apc-gateway``).
+    """
+    state = os.environ.get("STATE_DIRECTORY", "").split(":")[0]
+    if state:
+        return Path(state)
+    xdg = os.environ.get("XDG_STATE_HOME") or str(Path.home() / ".local" / "state")
+    return Path(xdg) / "apc-gateway"
+
+
+def source_tree_of(path: Path) -> Path | None:
+    """The source checkout `path` lives in, or ``None``.
+
+    A checkout is a parent directory holding one of :data:`SOURCE_TREE_MARKERS`.
+    """
+    for parent in Path(path).resolve().parents:
+        if any((parent / marker).exists() for marker in SOURCE_TREE_MARKERS):
+            return parent
+    return None
+
+
 def state_path_for(spec: LoopSpec, state_dir: Path | None) -> Path | None:
-    """Where a loop's state lives: ``state_dir/<file name>`` or next to the loop file."""
+    """Where a loop's state lives.
+
+    With `state_dir` (``--state-dir``): ``state_dir/<file name>`` (``<loop>.json`` without
+    ``persistence.path``). Without it, an absolute ``persistence.path`` as written, and a
+    relative one next to the loop file, unless the loop file lives in a source checkout
+    (:func:`source_tree_of`): then under :func:`default_state_dir`, so that running
+    ``apc-gateway run configs/quadtank-modbus.toml`` in a clone writes no state into it.
+    No ``persistence.path`` and no `state_dir`: no persistence (``None``).
+    """
     p = spec.config.persistence.path
     if p is None:
         return None if state_dir is None else state_dir / f"{spec.config.name}.json"
     path = Path(p)
     if state_dir is not None:
         return state_dir / path.name
-    return path if path.is_absolute() else spec.path.parent / path
+    if path.is_absolute():
+        return path
+    tree = source_tree_of(spec.path)
+    if tree is not None:
+        outside = default_state_dir() / path.name
+        _log.info(
+            "%s: state in %s (the loop file is in the source tree %s; --state-dir to choose)",
+            spec.config.name,
+            outside,
+            tree,
+        )
+        return outside
+    return spec.path.parent / path
 
 
 async def _supervise(

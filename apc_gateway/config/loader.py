@@ -2,14 +2,17 @@
 
 from __future__ import annotations
 
+import difflib
 import json
 import re
 import tomllib
+import types
+import typing
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from pydantic import ValidationError
+from pydantic import BaseModel, ValidationError
 
 from .models import _ENDPOINT, _ENV_NAME, _NAME, _OPCUA_ENDPOINT, LoopConfig
 
@@ -181,7 +184,48 @@ def _describe(err: dict) -> str:
     return msg if "got" in msg else f"{msg}{got}"
 
 
-def validation_lines(exc: ValidationError, data: Any) -> list[str]:
+def _models_in(tp: Any) -> list[type[BaseModel]]:
+    """The pydantic models an annotation can hold (through unions, lists, Annotated)."""
+    if isinstance(tp, type) and issubclass(tp, BaseModel):
+        return [tp]
+    out: list[type[BaseModel]] = []
+    origin = typing.get_origin(tp)
+    if origin is typing.Annotated:
+        return _models_in(typing.get_args(tp)[0])
+    if origin in (typing.Union, types.UnionType, list, tuple, dict) or origin is not None:
+        for arg in typing.get_args(tp):
+            for m in _models_in(arg):
+                if m not in out:
+                    out.append(m)
+    return out
+
+
+def _keys_at(model: type[BaseModel], loc: Sequence[Any]) -> list[str]:
+    """The keys the table at `loc` (a pydantic error location) may hold, [] if unknown."""
+    candidates = [model]
+    for part in loc:
+        if isinstance(part, int):
+            continue
+        having = [m for m in candidates if part in m.model_fields]
+        if having:
+            candidates = [
+                sub for m in having for sub in _models_in(m.model_fields[part].annotation)
+            ]
+        # else: a union branch label ("modbus", "list[DriverConfig]"): same candidates
+    return sorted({key for m in candidates for key in m.model_fields})
+
+
+def _unknown_key_hint(model: type[BaseModel] | None, loc: Sequence[Any]) -> str:
+    """``"; did you mean 'host'?"`` for a misspelt key, else ``""``."""
+    if model is None or not loc or not isinstance(loc[-1], str):
+        return ""
+    close = difflib.get_close_matches(loc[-1], _keys_at(model, loc[:-1]), n=2, cutoff=0.6)
+    return f"; did you mean {' or '.join(repr(c) for c in close)}?" if close else ""
+
+
+def validation_lines(
+    exc: ValidationError, data: Any, model: type[BaseModel] | None = None
+) -> list[str]:
     """``key.path: reason`` lines of a pydantic error on ``data`` (one union branch each).
 
     Parameters
@@ -189,6 +233,9 @@ def validation_lines(exc: ValidationError, data: Any) -> list[str]:
     exc : pydantic.ValidationError
     data : Any
         The parsed file the model was validated from (key paths are resolved in it).
+    model : pydantic model class, optional
+        The model validated; with it an unknown key also gets the closest known keys of
+        its table (``unknown key (check the spelling); did you mean 'host'?``).
     """
     errors = []
     for err in exc.errors(include_url=False):
@@ -223,7 +270,10 @@ def validation_lines(exc: ValidationError, data: Any) -> list[str]:
                     if len(collapsed[at]) == 1:
                         lines.append(f"\0{at}")
                 continue
-        for reason in _describe(err).split("\n"):
+        described = _describe(err)
+        if err.get("type") == "extra_forbidden":
+            described += _unknown_key_hint(model, tuple(err["loc"]))
+        for reason in described.split("\n"):
             where = path
             m = _LEADING_PATH.match(reason)
             if m:  # a cross-check names its own key path: "a.b[0].c: reason"
@@ -315,7 +365,8 @@ def load_loop_config(path: str | Path) -> LoopConfig:
     try:
         return LoopConfig.model_validate(data)
     except ValidationError as exc:
-        raise ConfigError([f"{p}: {line}" for line in validation_lines(exc, data)]) from None
+        lines = validation_lines(exc, data, LoopConfig)
+        raise ConfigError([f"{p}: {line}" for line in lines]) from None
     except RecursionError:  # defensive: _too_deep bounds the nesting
         raise ConfigError([f"{p}: (top level): nested too deeply"]) from None
 

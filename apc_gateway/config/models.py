@@ -44,7 +44,9 @@ _ENV_NAME = r"^[A-Za-z_][A-Za-z0-9_]*$"
 
 
 class _Model(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True, str_strip_whitespace=True)
+    model_config = ConfigDict(
+        extra="forbid", frozen=True, str_strip_whitespace=True, use_attribute_docstrings=True
+    )
 
 
 FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
@@ -60,11 +62,18 @@ class Register(_Model):
     """A Modbus location: table, zero-based protocol address, data type."""
 
     table: Literal["holding", "input", "coil", "discrete"]
+    """Modbus table: holding/input registers (16-bit words) or coil/discrete bits."""
     address: Annotated[int, Field(ge=0, le=65535)]
+    """Zero-based protocol address of the first register (or bit), 0-65535."""
     type: Literal["float32", "int16", "uint16", "int32", "uint32", "bool"] = "float32"
+    """Data type; a float32 or 32-bit integer takes two registers, bool is for coils and
+    discrete inputs."""
     word_order: Literal["big", "little"] | None = None
+    """Word order of a two-register value; None: the plant's word_order."""
     scale: FiniteFloat = 1.0
+    """Engineering value = raw * scale + offset (not 0)."""
     offset: FiniteFloat = 0.0
+    """Engineering value = raw * scale + offset."""
 
     @model_validator(mode="after")
     def _consistent(self) -> Register:
@@ -118,21 +127,44 @@ class OutputSignal(_Model):
     """
 
     name: Annotated[str, Field(pattern=_NAME)]
+    """Name of the controlled variable (letters, digits, _ and -; starts with a letter)."""
     modbus: Register | None = None
+    """Modbus register of the measurement (Modbus plants)."""
     node: NodeId | None = None
+    """OPC UA node id of the measurement (OPC UA plants)."""
     range: tuple[FiniteFloat, FiniteFloat]
+    """[low, high] of a valid measurement, in the signal's unit; outside it the value is
+    BAD."""
     max_rate: PositiveFloat | None = None
+    """Largest credible change per second (unit/s); a faster jump is BAD and latched. None:
+    no rate check."""
     frozen_cycles: Annotated[int, Field(ge=2, le=100_000)] = 3
+    """Readings in a row, bit-for-bit identical, before the frozen-sensor check judges the
+    value."""
     frozen_motion: Annotated[float, Field(gt=0, le=1, allow_inf_nan=False)] | None = 0.01
+    """Predicted motion, as a share of range, above which an unchanged reading is frozen
+    (None: off)."""
     frozen_after_s: PositiveFloat | None = None
+    """Plant seconds of a constant value after which it is frozen whatever the inputs did
+    (None: off)."""
     model_check: bool = True
+    """Judge a reading with a one-step prediction error far outside the recent band a
+    suspect measurement."""
     model_check_sigmas: Annotated[float, Field(ge=3, le=1000, allow_inf_nan=False)] = 8.0
+    """Model check threshold in multiples of the recent prediction-error band."""
     model_check_floor: PositiveFloat | None = None
+    """Smallest prediction error judged suspect, in the signal's unit (None: 5 % of
+    range)."""
     setpoint_modbus: Register | None = None
+    """HMI register of the setpoint (writable); a change there is a setpoint request."""
     setpoint_node: NodeId | None = None
+    """OPC UA node of the setpoint (a change there is a setpoint request)."""
     setpoint_range: tuple[FiniteFloat, FiniteFloat] | None = None
+    """[low, high] a setpoint must lie in (inside range); None: range."""
     setpoint_default: FiniteFloat
+    """Setpoint at start, until the PLC, the console or the HMI changes it."""
     unit: Unit = ""
+    """Engineering unit shown in telemetry and the HMI (e.g. V, cm, m)."""
     priority: PositiveFloat = 1.0
     """Weight of this output when the inputs cannot hold every output at its setpoint
     (saturation): the outputs of lower weight give way first (``docs/control.md``)."""
@@ -144,7 +176,9 @@ class OutputSignal(_Model):
     high_limit_modbus: Register | None = None
     """HMI register of the operator high limit."""
     low_limit_node: NodeId | None = None
+    """OPC UA node of the operator low limit."""
     high_limit_node: NodeId | None = None
+    """OPC UA node of the operator high limit."""
 
     _range = field_validator("range", "setpoint_range", "operating_limits")(
         lambda v: v if v is None else _check_range(v)
@@ -189,16 +223,30 @@ class InputSignal(_Model):
     """A manipulated variable: the command the gateway writes."""
 
     name: Annotated[str, Field(pattern=_NAME)]
+    """Name of the manipulated variable (letters, digits, _ and -; starts with a letter)."""
     modbus: Register | None = None
+    """Modbus register the gateway writes the command to (holding register or coil)."""
     node: NodeId | None = None
+    """OPC UA node the gateway writes the command to."""
     applied_modbus: Register | None = None
+    """Read-back register of what the plant really receives; the model learns from it."""
     applied_node: NodeId | None = None
+    """OPC UA node of the read-back of what the plant really receives."""
     range: tuple[FiniteFloat, FiniteFloat]
+    """[low, high] of the command, in the signal's unit; the controller's output is clipped
+    to it."""
     rate_max: PositiveFloat | None = None
+    """Largest change of the command per second (unit/s); None: no rate limit."""
     safe: FiniteFloat
+    """Safe command: the HOLD output with mode.hold_output = 'safe' and the start value
+    without 'initial'."""
     shutdown: FiniteFloat | None = None
+    """Command written when the gateway stops after driving the plant (AUTO or HOLD); leave
+    out to write nothing."""
     initial: FiniteFloat | None = None
+    """Command assumed at start before any read-back (default: safe)."""
     unit: Unit = ""
+    """Engineering unit of the command (e.g. V)."""
 
     _range = field_validator("range")(_check_range)
 
@@ -216,14 +264,23 @@ class ModbusPlant(_Model):
     """Connection to a Modbus TCP server (the PLC)."""
 
     protocol: Literal["modbus"]
+    """'modbus': Modbus TCP."""
     host: Annotated[str, Field(min_length=1, max_length=253)]
+    """Host name or address of the PLC's Modbus TCP server."""
     port: Annotated[int, Field(ge=1, le=65535)] = 502
+    """TCP port of the Modbus server."""
     device_id: Annotated[int, Field(ge=0, le=255)] = 1
+    """Modbus unit (device) id."""
     timeout_s: Seconds = 0.5
+    """Timeout of one request, s; a late reply counts as a failed read or write."""
     reconnect_initial_s: Seconds = 0.2
+    """First wait before a reconnection, s; doubled after each failure."""
     reconnect_max_s: Seconds = 10.0
+    """Longest wait between reconnections, s."""
     word_order: Literal["big", "little"] = "big"
+    """Default word order of two-register values ('big': high word first)."""
     max_block: Annotated[int, Field(ge=1, le=125)] = 120
+    """Most registers read in one request (block reads group neighbouring points)."""
 
     @model_validator(mode="after")
     def _backoff(self) -> ModbusPlant:
@@ -239,7 +296,9 @@ class SecretRef(_Model):
     """
 
     file: FilePath | None = None
+    """File holding the secret (mode 0600 or stricter)."""
     env: Annotated[str, Field(pattern=_ENV_NAME, max_length=256)] | None = None
+    """Environment variable holding the secret."""
 
     @model_validator(mode="after")
     def _one(self) -> SecretRef:
@@ -252,14 +311,23 @@ class OpcUaSecurity(_Model):
     """Secure channel and user of an OPC UA connection."""
 
     policy: Literal["Basic256Sha256"] = "Basic256Sha256"
+    """Security policy of the secure channel."""
     mode: Literal["Sign", "SignAndEncrypt"] = "SignAndEncrypt"
+    """Message security mode: Sign or SignAndEncrypt."""
     certificate: FilePath
+    """The gateway's client certificate (DER or PEM; apc-gateway certs makes one)."""
     private_key: SecretRef
+    """Where the client certificate's private key lives."""
     server_certificate: FilePath | None = None
+    """The server certificate to trust (or trust_dir; exactly one)."""
     trust_dir: FilePath | None = None
+    """Directory of trusted server certificates (or server_certificate; exactly one)."""
     username: Annotated[str, Field(min_length=1, max_length=256)] | None = None
+    """User name for the session (with password); None: anonymous."""
     password: SecretRef | None = None
+    """Where the user's password lives (with username)."""
     application_uri: Annotated[str, Field(min_length=1, max_length=1024)] = "urn:apc-gateway:client"
+    """Application URI of the client; must match the certificate's."""
 
     @model_validator(mode="after")
     def _trust(self) -> OpcUaSecurity:
@@ -276,13 +344,22 @@ class OpcUaPlant(_Model):
     """Connection to an OPC UA server (the PLC)."""
 
     protocol: Literal["opcua"]
+    """'opcua': OPC UA client."""
     endpoint: Annotated[str, Field(pattern=_OPCUA_ENDPOINT, max_length=1024)]
+    """Server endpoint URL, opc.tcp://host:port/path."""
     namespace_uri: Annotated[str, Field(min_length=1, max_length=1024)] | None = None
+    """Namespace URI that ns=... in node ids refers to (resolved at connect); None: indexes
+    as written."""
     timeout_s: Seconds = 1.0
+    """Timeout of one service call, s."""
     reconnect_initial_s: Seconds = 0.2
+    """First wait before a reconnection, s; doubled after each failure."""
     reconnect_max_s: Seconds = 10.0
+    """Longest wait between reconnections, s."""
     security: OpcUaSecurity | None = None
+    """Secure channel and user; None: no security (refused with require_security)."""
     require_security: bool = False
+    """Refuse to start without a security section."""
 
     @model_validator(mode="after")
     def _checks(self) -> OpcUaPlant:
@@ -297,7 +374,9 @@ class ModeConfig(_Model):
     """The PLC's mode register and the mode rules."""
 
     modbus: Register | None = None
+    """PLC register of the mode (holding register): the PLC's HMI requests modes there."""
     node: NodeId | None = None
+    """OPC UA node of the mode."""
     codes: dict[
         Literal["MONITOR", "MANUAL", "AUTO", "HOLD"], Annotated[int, Field(ge=0, le=2**32 - 1)]
     ] = {
@@ -306,11 +385,17 @@ class ModeConfig(_Model):
         "AUTO": 2,
         "HOLD": 3,
     }
+    """Register value of each mode (four distinct codes)."""
     initial: Literal["MONITOR", "MANUAL", "AUTO", "HOLD"] = "MONITOR"
+    """Mode at start (MONITOR, MANUAL or HOLD; never AUTO)."""
     bad_cycles_to_hold: Annotated[int, Field(ge=1, le=1000)] = 3
+    """Consecutive bad cycles (bad data, failed read or write) before HOLD."""
     bumpless_cycles: Annotated[int, Field(ge=1, le=100_000)] = 10
+    """Cycles over which the difference at the switch to AUTO fades out."""
     hold_output: Literal["last", "safe"] = "last"
+    """Output in HOLD: the last good command or each input's safe value."""
     on_stop: Literal["MANUAL", "MONITOR", "HOLD", "keep"] = "MANUAL"
+    """Mode code written to the PLC when the gateway stops ('keep': none)."""
 
     @field_validator("codes")
     @classmethod
@@ -336,8 +421,11 @@ class HeartbeatConfig(_Model):
     """The register the gateway increments every good cycle (PLC watchdog)."""
 
     modbus: Register | None = None
+    """Register the gateway increments every good cycle (holding register)."""
     node: NodeId | None = None
+    """OPC UA node the gateway increments every good cycle."""
     modulo: Annotated[int, Field(ge=2, le=65536)] = 65536
+    """The heartbeat counts modulo this number."""
 
 
 class AckConfig(_Model):
@@ -348,15 +436,20 @@ class AckConfig(_Model):
     """
 
     modbus: Register | None = None
+    """Register an HMI writes (non-zero) to acknowledge latched measurements."""
     node: NodeId | None = None
+    """OPC UA node an HMI writes (non-zero) to acknowledge latched measurements."""
 
 
 class DriverConfig(_Model):
     """Reference model of the driver block for one output (or all)."""
 
     kind: Literal["first_order", "second_order"] = "first_order"
+    """Reference model of the desired trajectory: first or second order."""
     tau_s: Annotated[float, Field(ge=0, le=1e6, allow_inf_nan=False)]
+    """Time constant of the reference model, s (0: jump to the setpoint)."""
     zeta: PositiveFloat = 1.0
+    """Damping ratio of a second-order reference model."""
     constraint_aware: bool = False
     """Slow this output's desired trajectory so that the inputs stay inside their range
     and rate limits where a feasible trajectory exists (the paper's future work)."""
@@ -370,22 +463,34 @@ class PriorModel(_Model):
     """Prior ARX model: ``A`` (n, r, r) and ``B`` (m, r, s) as nested lists."""
 
     A: _Matrices
+    """Prior ARX output coefficients A_1..A_n, shape (n, r, r) as nested lists."""
     B: _Matrices
+    """Prior ARX input coefficients B_1..B_m, shape (m, r, s) as nested lists."""
 
 
 class AdaptationConfig(_Model):
     """The adaptation mechanism (MRLS) and its supervision."""
 
     enabled: bool = True
+    """Adapt the model online (MRLS); false keeps the prior."""
     forgetting: Annotated[float, Field(gt=0, le=1)] = 1.0
+    """Forgetting factor gamma of the MRLS, (0, 1]; 1: no forgetting."""
     p0: Annotated[float, Field(gt=0, le=1e9, allow_inf_nan=False)] = 10.0
+    """Initial (and reset) covariance diagonal P0."""
     reset_threshold: (
         PositiveFloat | Annotated[list[PositiveFloat], Field(min_length=1, max_length=64)] | None
     ) = None
+    """Prediction error that resets the covariance (one value or one per output); None: from
+    the noise (reset_sigma)."""
     reset_holdoff: Annotated[int, Field(ge=0, le=1_000_000)] = 20
+    """Cycles after a covariance reset before another may happen."""
     reset_skip: Annotated[int, Field(ge=0, le=100)] | None = None
+    """Samples not fitted after a reset (None: the model order n)."""
     trace_max: Annotated[float, Field(gt=0, le=1e15, allow_inf_nan=False)] | None = None
+    """Bound on trace(P) against covariance wind-up (None: no bound)."""
     dead_zone: Annotated[float, Field(ge=0, allow_inf_nan=False)] = 0.0
+    """Fixed dead zone on the one-step prediction error: smaller errors do not adapt (output
+    units)."""
     dead_zone_sigma: Annotated[float, Field(ge=0, le=100, allow_inf_nan=False)] = 3.0
     """Dead zone in standard deviations of the prediction error's noise (estimated
     online); the zone is the larger of this and ``dead_zone``. 0 disables."""
@@ -400,10 +505,17 @@ class ControllerConfig(_Model):
     """The MIMO-APC."""
 
     n: Annotated[int, Field(ge=1, le=10)]
+    """Order of the ARX model in the outputs (A_1..A_n)."""
     m: Annotated[int, Field(ge=1, le=10)]
+    """Order of the ARX model in the inputs (B_1..B_m)."""
     horizon: Annotated[int, Field(ge=1, le=100)]
+    """Prediction horizon Np in periods."""
     offset: Literal["none", "bias", "delta"] = "delta"
+    """Offset remedy: 'delta' (increments, offset-free), 'bias' (estimated bias) or 'none'
+    (the paper's form)."""
     rcond_min: Annotated[float, Field(gt=0, lt=1)] = 1e-6
+    """Below this reciprocal condition number of H the law is solved as damped least
+    squares."""
     noise_filter_s: Annotated[float, Field(ge=0, allow_inf_nan=False)] | None = None
     """Time constant of the predictor's noise filter (observer polynomial), s: trades the
     speed of disturbance rejection for quiet actuators; 0 is the paper's law. ``None``:
@@ -416,27 +528,36 @@ class ControllerConfig(_Model):
     """Share of each input's range (at each end) and rate step the constraint-aware
     driver keeps free."""
     driver: DriverConfig | Annotated[list[DriverConfig], Field(min_length=1, max_length=64)]
+    """The driver block's reference model: one for all outputs or one per output."""
     prior: PriorModel
+    """The prior ARX model the controller starts from."""
     adaptation: AdaptationConfig = AdaptationConfig()
+    """Online adaptation (MRLS) and its supervision (covariance resets, bounds, gates)."""
 
 
 class PersistenceConfig(_Model):
     """Where and how often the controller state is saved."""
 
     path: FilePath | None = None
+    """State file (model, covariance, histories): relative to the loop file's directory,
+    or under ~/.local/state/apc-gateway when the loop file is in a source checkout; with
+    --state-dir only its file name counts. None: no state without --state-dir."""
     every_cycles: Annotated[int, Field(ge=1, le=10_000_000)] = 60
+    """Save the state every this many cycles (and at stop)."""
 
 
 class CommandsConfig(_Model):
     """Operator commands over Zenoh (``apc/<site>/<loop>/cmd/...``); off by default."""
 
     enabled: bool = False
+    """Accept operator commands over Zenoh (cmd, HMI); off by default."""
     allowed_modes: list[Literal["MONITOR", "MANUAL", "AUTO", "HOLD"]] = [
         "MONITOR",
         "MANUAL",
         "AUTO",
         "HOLD",
     ]
+    """Modes a Zenoh command may request."""
 
 
 class TelemetryConfig(_Model):
@@ -447,15 +568,26 @@ class TelemetryConfig(_Model):
     """
 
     enabled: bool = True
+    """Publish telemetry and events over Zenoh."""
     mode: Literal["peer", "client"] = "peer"
+    """Zenoh session mode: peer (listens) or client (connects to a router)."""
     connect: Annotated[list[Endpoint], Field(max_length=16)] = []
+    """Zenoh endpoints to connect to (e.g. tcp/10.0.0.5:7447)."""
     listen: Annotated[list[Endpoint], Field(max_length=16)] = ["tcp/127.0.0.1:7447"]
+    """Zenoh endpoints to listen on (loopback by default)."""
     multicast_scouting: bool = False
+    """Find peers by multicast scouting (off: explicit endpoints only)."""
     queue_size: Annotated[int, Field(ge=1, le=1_000_000)] = 1000
+    """Telemetry records queued for publishing; the oldest are dropped when full."""
     replay_telemetry: Annotated[int, Field(ge=0, le=100_000)] = 300
+    """Last telemetry records kept for late subscribers (replay)."""
     replay_events: Annotated[int, Field(ge=0, le=100_000)] = 256
+    """Last events kept for late subscribers (replay)."""
     config_file: FilePath | None = None
+    """Zenoh JSON5 configuration loaded first (TLS, access control); the keys here override
+    it."""
     commands: CommandsConfig = CommandsConfig()
+    """Operator commands over Zenoh (apc/<site>/<loop>/cmd/...)."""
 
     @model_validator(mode="after")
     def _session(self) -> TelemetryConfig:
@@ -486,17 +618,29 @@ class LoopConfig(_Model):
     """One control loop."""
 
     name: Annotated[str, Field(pattern=_NAME)]
+    """Name of the loop (unique per gateway; the Zenoh key apc/<site>/<name>)."""
     site: Annotated[str, Field(pattern=_NAME)] = "site"
+    """Site of the loop (the Zenoh key apc/<site>/<name>)."""
     period_s: Annotated[float, Field(ge=0.001, le=3600, allow_inf_nan=False)]
+    """Control period T, s (plant time)."""
     plant: Annotated[ModbusPlant | OpcUaPlant, Field(discriminator="protocol")]
+    """Connection to the PLC: Modbus TCP or OPC UA (protocol selects)."""
     outputs: Annotated[list[OutputSignal], Field(min_length=1, max_length=64)]
+    """Controlled variables (measurements with setpoints), r of them."""
     inputs: Annotated[list[InputSignal], Field(min_length=1, max_length=64)]
+    """Manipulated variables (commands the gateway writes), s of them."""
     mode: ModeConfig = ModeConfig()
+    """Mode register, mode codes and rules (initial mode, HOLD, bumpless transfer, stop)."""
     heartbeat: HeartbeatConfig | None = None
+    """Register the gateway increments every good cycle (PLC watchdog)."""
     ack: AckConfig | None = None
+    """Register an HMI writes to acknowledge latched measurements."""
     controller: ControllerConfig
+    """The MIMO-APC: model orders, horizon, driver, prior model, adaptation."""
     persistence: PersistenceConfig = PersistenceConfig()
+    """Saving the controller state (model, covariance) for a warm start."""
     telemetry: TelemetryConfig = TelemetryConfig()
+    """Zenoh telemetry, events and operator commands."""
 
     @model_validator(mode="after")
     def _cross_checks(self) -> LoopConfig:

@@ -98,4 +98,5 @@ def load_scenario(name_or_path: str) -> Scenario:
     try:
         return Scenario.model_validate(data)
     except ValidationError as exc:
-        raise ConfigError([f"{path}: {line}" for line in validation_lines(exc, data)]) from None
+        lines = validation_lines(exc, data, Scenario)
+        raise ConfigError([f"{path}: {line}" for line in lines]) from None
