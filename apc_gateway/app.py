@@ -28,6 +28,7 @@ from apc_gateway.runtime.plan import (
     ACK,
     HEARTBEAT,
     MODE,
+    PLANT_TIME,
     applied_signal,
     limit_signal,
     setpoint_signal,
@@ -88,6 +89,9 @@ def _locations(cfg: LoopConfig, kind: str) -> dict[str, Any]:
         where[HEARTBEAT] = getattr(cfg.heartbeat, kind)
     if cfg.ack is not None and getattr(cfg.ack, kind) is not None:
         where[ACK] = getattr(cfg.ack, kind)
+    plant_time = getattr(cfg.plant, f"time_{kind}", None)
+    if plant_time is not None:
+        where[PLANT_TIME] = plant_time
     return where
 
 

@@ -281,6 +281,9 @@ class ModbusPlant(_Model):
     """Default word order of two-register values ('big': high word first)."""
     max_block: Annotated[int, Field(ge=1, le=125)] = 120
     """Most registers read in one request (block reads group neighbouring points)."""
+    time_modbus: Register | None = None
+    """Register where the plant publishes its own clock, s (plant emulators and simulators
+    do); the gateway warns when that clock runs at another speed than its --speed."""
 
     @model_validator(mode="after")
     def _backoff(self) -> ModbusPlant:
@@ -360,6 +363,9 @@ class OpcUaPlant(_Model):
     """Secure channel and user; None: no security (refused with require_security)."""
     require_security: bool = False
     """Refuse to start without a security section."""
+    time_node: NodeId | None = None
+    """Node where the plant publishes its own clock, s (plant emulators and simulators do);
+    the gateway warns when that clock runs at another speed than its --speed."""
 
     @model_validator(mode="after")
     def _checks(self) -> OpcUaPlant:

@@ -45,6 +45,7 @@ from .plan import SignalPlan
 from .reporting import snapshot, telemetry_record
 from .schedule import PeriodicSchedule
 from .setpoints import Setpoints
+from .speed_check import MIN_WINDOW_S, SpeedCheck
 
 __all__ = ["ControlLoop", "LoopStatus"]
 
@@ -152,6 +153,7 @@ class ControlLoop:
         )
         self._heartbeat = 0
         self._ack_seen: float | None = None
+        self._speed_check = SpeedCheck(self.speed, max(MIN_WINDOW_S, 3 * self.wall_period))
         self._resync = 0
         self._gap = True  # the controller's histories must restart from measured data
         self._coasted = np.zeros(len(config.outputs), dtype=int)
@@ -297,6 +299,7 @@ class ControlLoop:
             return
         writes: dict[str, float] = {}
         self._handle_ack(reading, writes)
+        self._check_speed(reading)
         y, bad = self._validate(reading)
         good = not bad.any()
         self._handle_mode_register(reading, good)
@@ -347,6 +350,25 @@ class ControlLoop:
         # the histories restart from measured data
         self._gap = True
         self.status.inputs_good = False
+
+    def _check_speed(self, reading: Reading) -> None:
+        """Warn (log and event) when the plant's clock disagrees with ``--speed``."""
+        if self.plan.plant_time is None:
+            return
+        sample = reading.get(self.plan.plant_time)
+        if sample.quality is not Quality.GOOD:
+            return
+        message = self._speed_check.feed(reading.finished, sample.value)
+        if message is None:
+            return
+        mismatch = self._speed_check.mismatch
+        (_log.warning if mismatch else _log.info)("%s: %s", self.name, message)
+        self.event(
+            "speed_mismatch" if mismatch else "speed_match",
+            "warning" if mismatch else "info",
+            message,
+            {"speed": self.speed, "plant_speed": self._speed_check.measured},
+        )
 
     def _handle_ack(self, reading: Reading, writes: dict[str, float]) -> None:
         """An HMI acknowledgement: a change of the ack register to a non-zero value."""

@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 
 from apc_gateway.config.models import LoopConfig
 
-__all__ = ["ACK", "HEARTBEAT", "MODE", "SignalPlan", "limit_signal"]
+__all__ = ["ACK", "HEARTBEAT", "MODE", "PLANT_TIME", "SignalPlan", "limit_signal"]
 
 MODE = ":mode"
 """Name of the mode register signal."""
@@ -21,6 +21,10 @@ HEARTBEAT = ":heartbeat"
 
 ACK = ":ack"
 """Name of the acknowledge register signal (HMI -> gateway, reset to 0 by the gateway)."""
+
+
+PLANT_TIME = ":plant_time"
+"""Name of the plant's clock signal (emulators and simulators publish one)."""
 
 
 def setpoint_signal(output: str) -> str:
@@ -50,7 +54,7 @@ class SignalPlan:
         Output name -> setpoint signal name, for outputs with an HMI setpoint.
     applied : dict
         Input name -> read-back signal name, for inputs with one.
-    mode, heartbeat, ack : str or None
+    mode, heartbeat, ack, plant_time : str or None
         Signal names, or None when not configured.
     limits : dict
         ``(output, "lo" | "hi")`` -> signal name, for the operator limits with an HMI
@@ -65,6 +69,7 @@ class SignalPlan:
     heartbeat: str | None
     ack: str | None = None
     limits: dict[tuple[str, str], str] = field(default_factory=dict)
+    plant_time: str | None = None
 
     @classmethod
     def from_config(cls, config: LoopConfig) -> SignalPlan:
@@ -106,12 +111,17 @@ class SignalPlan:
                 )
                 if has(reg, node)
             },
+            plant_time=(
+                PLANT_TIME
+                if (config.plant.time_modbus if modbus else config.plant.time_node) is not None
+                else None
+            ),
         )
 
     @property
     def reads(self) -> tuple[str, ...]:
         """Every signal read each cycle."""
-        extra = [s for s in (self.mode, self.ack) if s]
+        extra = [s for s in (self.mode, self.ack, self.plant_time) if s]
         return (
             *self.outputs,
             *self.setpoints.values(),

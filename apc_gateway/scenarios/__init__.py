@@ -50,7 +50,8 @@ class ScenarioInfo:
         ``quadtank`` or ``drone``.
     run_s : float
         Wall-clock run time in seconds, measured on the 2-core development VM (start-up
-        included); a guide, not a promise.
+        included; ``nmp-johansson-plus`` from the benchmark's documentation); a guide,
+        not a promise.
     summary : str
         One line.
     """
@@ -95,35 +96,35 @@ CATALOG: Final[tuple[ScenarioInfo, ...]] = (
         "drone-waypoints",
         "bench quality",
         "drone",
-        25,
+        33,
         "drone flight: MIMO-APC, tuned PD, oracle MPC",
     ),
     ScenarioInfo(
         "drone-waypoints-tuned-driver",
         "bench quality",
         "drone",
-        15,
+        10,
         "the same, MIMO-APC's driver tuned like the PD",
     ),
     ScenarioInfo(
         "min-phase-paper",
         "bench quality",
         "quadtank",
-        15,
+        4,
         "tank, minimum phase, Table 3: PI, SISO-APC, MPC",
     ),
     ScenarioInfo(
         "min-phase-johansson",
         "bench quality",
         "quadtank",
-        40,
+        32,
         "tank, minimum phase, Johansson's P-",
     ),
     ScenarioInfo(
         "min-phase-paper-30s",
         "bench quality",
         "quadtank",
-        15,
+        6,
         "tank: the paper's valve change at 30 s, steps",
     ),
     ScenarioInfo(
@@ -137,21 +138,21 @@ CATALOG: Final[tuple[ScenarioInfo, ...]] = (
         "nmp-paper",
         "bench quality",
         "quadtank",
-        30,
+        6,
         "tank, non-minimum phase, Table 3",
     ),
     ScenarioInfo(
         "nmp-paper-2mV",
         "bench quality",
         "quadtank",
-        30,
+        6,
         "the same with 2 mV level-sensor noise",
     ),
     ScenarioInfo(
         "field-behaviour",
         "bench quality",
         "quadtank",
-        40,
+        18,
         "tank: drift, noise gain, saturation, filter",
     ),
 )

@@ -29,10 +29,17 @@ from typing import Any, TextIO
 from .records import validate_name
 from .zenoh_sink import ZenohListener, ZenohSettings
 
-__all__ = ["format_alive", "format_event", "format_telemetry", "tail"]
+__all__ = ["HEADER", "format_alive", "format_event", "format_telemetry", "tail"]
 
 _INBOX_SIZE = 10_000
 _LABEL_WIDTH = 18
+
+HEADER = (
+    f"# {'time':<12}  {'site/loop':<{_LABEL_WIDTH}} {'mode':<8} "
+    "y OUTPUT measured/setpoint  u INPUT as the plant received it (the read-back, also in "
+    "MONITOR)  e one-step prediction error  cycle latency"
+)
+"""The column header ``tail`` prints first (events: ``EVENT severity kind: message``)."""
 
 _RESET = "\x1b[0m"
 _COLOURS = {"info": "\x1b[36m", "warning": "\x1b[33;1m", "error": "\x1b[31;1m"}
@@ -219,6 +226,7 @@ async def tail(
     try:
         tkey, ekey, _ = listener.key_exprs
         emit(f"# tail {tkey} {ekey} ({settings.describe()})")
+        emit(HEADER)
         while max_records is None or printed < max_records:
             timeout = None if deadline is None else deadline - aloop.time()
             if timeout is not None and timeout <= 0:

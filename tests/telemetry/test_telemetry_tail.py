@@ -11,7 +11,13 @@ from typing import Any
 import pytest
 import zenoh
 
-from apc_gateway.telemetry.tail import format_alive, format_event, format_telemetry, tail
+from apc_gateway.telemetry.tail import (
+    HEADER,
+    format_alive,
+    format_event,
+    format_telemetry,
+    tail,
+)
 from apc_gateway.telemetry.zenoh_sink import TelemetryError, ZenohSettings, ZenohSink
 
 SITE = "test-site"
@@ -47,9 +53,10 @@ async def test_tail_prints_records_from_a_real_publisher(
     assert await task == 0  # an exit status
     lines = out.getvalue().splitlines()
     assert lines[0].startswith(f"# tail apc/{SITE}/*/telemetry apc/{SITE}/*/events")
+    assert lines[1] == HEADER and "measured/setpoint" in HEADER and "read-back" in HEADER
     alive = [ln for ln in lines if " ALIVE " in ln]
     assert alive and f"(alive: {SITE}/tanks)" in alive[0]
-    records = [ln for ln in lines[1:] if " ALIVE " not in ln]
+    records = [ln for ln in lines[2:] if " ALIVE " not in ln]
     assert len(records) == 6
     telemetry = [ln for ln in records if " EVENT " not in ln]
     events = [ln for ln in records if " EVENT " in ln]
@@ -78,7 +85,7 @@ async def test_tail_filters_by_loop_and_shows_loops_going(
         await asyncio.sleep(0.02)
     sink.unregister_loop("drone")
     assert await asyncio.wait_for(task, 5.0) == 0
-    lines = out.getvalue().splitlines()[1:]
+    lines = out.getvalue().splitlines()[2:]
     assert not any("tanks" in ln for ln in lines)
     assert sum(" HOLD " in ln for ln in lines) == 3
     assert f"{SITE}/drone" in lines[0] and " ALIVE " in lines[0]
