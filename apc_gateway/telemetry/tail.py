@@ -36,8 +36,7 @@ _LABEL_WIDTH = 18
 
 HEADER = (
     f"# {'time':<12}  {'site/loop':<{_LABEL_WIDTH}} {'mode':<8} "
-    "y OUTPUT measured/setpoint  u INPUT as the plant received it (the read-back, also in "
-    "MONITOR)  e one-step prediction error  cycle latency"
+    "y NAME measured/setpoint  u NAME as received (read-back)  e prediction error  latency"
 )
 """The column header ``tail`` prints first (events: ``EVENT severity kind: message``)."""
 
