@@ -139,6 +139,24 @@ def _parse(text: str, where: str) -> dict[str, dict[str, str]]:
     return out
 
 
+def _forbidden_bits(path: Path) -> int:
+    """Permission bits a users file must not have.
+
+    Group and others, except that a systemd credential (``LoadCredential=``, in
+    ``$CREDENTIALS_DIRECTORY``: read-only, mode 0440, its group the service's own) may be
+    group-readable.
+    """
+    creds = os.environ.get("CREDENTIALS_DIRECTORY")
+    if creds:
+        try:
+            inside = Path(path).resolve().is_relative_to(Path(creds).resolve())
+        except OSError:
+            inside = False
+        if inside:
+            return stat.S_IRWXO | stat.S_IWGRP | stat.S_IXGRP
+    return stat.S_IRWXG | stat.S_IRWXO
+
+
 def _read(path: Path) -> dict[str, dict[str, str]]:
     try:
         text = path.read_text(encoding="utf-8")
@@ -236,7 +254,7 @@ class UserStore:
         stamp = (st.st_mtime_ns, st.st_size)
         if stamp == self._stamp:
             return
-        if st.st_mode & (stat.S_IRWXG | stat.S_IRWXO):
+        if st.st_mode & _forbidden_bits(self.path):
             message = (
                 f"{self.path}: readable by others (mode {stat.S_IMODE(st.st_mode):04o}); "
                 f"chmod 600 {self.path}"

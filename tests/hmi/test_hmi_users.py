@@ -158,3 +158,20 @@ def test_alarm_rule_and_journal(tmp_path, caplog):
         "id",
     ]
     again.close()
+
+
+def test_group_readable_only_as_a_systemd_credential(tmp_path, monkeypatch):
+    path = tmp_path / "users.json"
+    write_user(path, "ann", "operator", "operator-pass")
+    path.chmod(0o440)  # how systemd's LoadCredential= hands the file over
+    monkeypatch.delenv("CREDENTIALS_DIRECTORY", raising=False)
+    with pytest.raises(UsersFileError, match="readable by others"):
+        UserStore(path)
+    monkeypatch.setenv("CREDENTIALS_DIRECTORY", str(tmp_path))
+    assert UserStore(path).get("ann").role == "operator"
+    path.chmod(0o444)  # others: never
+    with pytest.raises(UsersFileError, match="readable by others"):
+        UserStore(path)
+    path.chmod(0o460)  # group-writable: never
+    with pytest.raises(UsersFileError, match="readable by others"):
+        UserStore(path)
