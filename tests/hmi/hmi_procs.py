@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import http.client
 import json
+import os
 import shutil
 import socket
 import ssl
@@ -263,10 +264,13 @@ def chromium_or_skip() -> str:
     """Debian's chromium, or skip with the reason when (and only when) it is absent.
 
     The ``playwright`` package is a dev dependency: without it the test errors instead of
-    skipping, so a broken environment is never mistaken for a missing browser.
+    skipping, so a broken environment is never mistaken for a missing browser. Under
+    ``.ci/run`` as root (``APC_REQUIRE_CHROMIUM=1``) a missing chromium fails the test.
     """
     exe = shutil.which("chromium")
     if exe is None:
+        if os.environ.get("APC_REQUIRE_CHROMIUM") == "1":  # .ci/run as root: never skip
+            pytest.fail("chromium not installed (apt-get install chromium)", pytrace=False)
         pytest.skip("chromium not installed (apt-get install chromium)")
     return exe
 

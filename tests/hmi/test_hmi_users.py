@@ -175,3 +175,17 @@ def test_group_readable_only_as_a_systemd_credential(tmp_path, monkeypatch):
     path.chmod(0o460)  # group-writable: never
     with pytest.raises(UsersFileError, match="readable by others"):
         UserStore(path)
+
+
+def test_browser_tests_skip_only_without_chromium_and_never_in_ci(monkeypatch):
+    import hmi_procs
+
+    monkeypatch.setattr(hmi_procs.shutil, "which", lambda name: None)
+    monkeypatch.delenv("APC_REQUIRE_CHROMIUM", raising=False)
+    with pytest.raises(pytest.skip.Exception, match=r"^chromium not installed \(apt-get"):
+        hmi_procs.chromium_or_skip()
+    monkeypatch.setenv("APC_REQUIRE_CHROMIUM", "1")
+    with pytest.raises(pytest.fail.Exception, match="chromium not installed"):
+        hmi_procs.chromium_or_skip()
+    monkeypatch.setattr(hmi_procs.shutil, "which", lambda name: f"/usr/bin/{name}")
+    assert hmi_procs.chromium_or_skip() == "/usr/bin/chromium"
