@@ -59,12 +59,13 @@ def test_drone_scenario_reaches_every_waypoint(capsys):
     [
         (
             ["--scenario", "nope"],
-            "no such scenario (shipped: drone-waypoints, tank-disturbance, tank-min-phase, "
-            "tank-valve-30s)",
+            "unknown scenario 'nope'; simulate takes: tank-min-phase, tank-valve-30s, "
+            "tank-disturbance, drone-waypoints",
         ),
         (["--scenario", "drone-waypoints"], "the loop has 2 outputs and 2 inputs, the plant 4"),
         (["--scenario", "tank-min-phase", "--plant", "drone"], "does not match scenario"),
         ([], "a loop file needs --scenario NAME"),
+        (["--scenario", "missing.toml"], "missing.toml: no such scenario (shipped: "),
     ],
 )
 def test_bad_simulations_exit_2_with_a_reason(capsys, argv, message):
@@ -81,7 +82,10 @@ def test_scenario_files_are_validated_with_key_paths(tmp_path):
     with pytest.raises(ConfigError) as info:
         load_scenario(str(bad))
     assert f"{bad}: events[0].t: must be >= 0, got -1" in info.value.errors
-    assert f"{bad}: events[0].mod: unknown key (check the spelling)" in info.value.errors
+    assert (
+        f"{bad}: events[0].mod: unknown key (check the spelling); did you mean 'mode'?"
+        in info.value.errors
+    )
 
 
 def _simulate(name: str):

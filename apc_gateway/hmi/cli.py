@@ -8,7 +8,6 @@ certificate, a non-loopback address without TLS, a missing extra.
 from __future__ import annotations
 
 import argparse
-import asyncio
 import getpass
 import logging
 import os
@@ -213,6 +212,8 @@ def run_hmi(args: argparse.Namespace) -> int:
         journal=journal,
         secure=tls is not None,
     )
+    import asyncio  # here, not at the top: `apc-gateway health` must stay light
+
     from .app import build_app
 
     app = build_app(auth, hub, history, hsts=tls is not None)
