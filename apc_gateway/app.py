@@ -107,7 +107,7 @@ def build_adapter(
     loop file's directory. ``clock`` (monotonic, s) stamps the readings and times the
     reconnection backoff: give the loop's clock when the loop runs on an injected one.
     """
-    plan = SignalPlan.from_config(cfg)
+    plan = SignalPlan.from_config(cfg, plant_time=True)
     if cfg.plant.protocol == "modbus":
         from apc_gateway.fieldbus.modbus import ModbusAdapter, ModbusPoint, ModbusSettings
 
@@ -353,6 +353,7 @@ async def run_service(
                     state_path=state_path_for(spec, state_dir),
                     on_cycle=callback,
                     phase=phase,
+                    check_speed=True,
                 )
                 if loops_out is not None:
                     loops_out.append(loop)

@@ -223,9 +223,7 @@ def create_client_certificate(
     if not overwrite:
         for p in (cert_path, key_path):
             if p.exists():
-                exc = FileExistsError(f"{p} exists (pass overwrite=True to replace it)")
-                exc.filename = str(p)
-                raise exc
+                raise FileExistsError(f"{p} exists (pass overwrite=True to replace it)")
     key = rsa.generate_private_key(public_exponent=65537, key_size=_KEY_SIZE)
     subject = x509.Name(
         [

@@ -473,7 +473,8 @@ def _cmd_certs(args: argparse.Namespace) -> int:
             overwrite=args.force,
         )
     except FileExistsError as exc:
-        message = f"{exc.filename} exists (add --force to replace it)"
+        there = next((p for p in (args.cert, args.key) if p.exists()), None)
+        message = f"{there} exists (add --force to replace it)" if there else str(exc)
         print(f"apc-gateway certs: {message}", file=sys.stderr)
         return 2
     except (OSError, ValueError) as exc:

@@ -232,7 +232,8 @@ def test_the_writer_round_trips_every_shipped_file():
     [
         (
             lambda d: d["controller"]["adaptation"].update(forgeting=0.99),
-            "controller.adaptation.forgeting: unknown key (check the spelling)",
+            "controller.adaptation.forgeting: unknown key (check the spelling); "
+            "did you mean 'forgetting'?",
         ),
         (
             lambda d: d["controller"]["adaptation"].update(p0=_nested(100, 1.0)),

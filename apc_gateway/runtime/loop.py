@@ -99,6 +99,10 @@ class ControlLoop:
     phase : float
         Delay of the first deadline as a fraction of the period, in ``[0, 1)``, so that
         many loops in one process spread their requests over the period.
+    check_speed : bool
+        Read the plant's clock (``[plant] time_modbus``/``time_node``, when the loop file
+        names one) and warn when it runs at another speed than `speed` (the service does;
+        off by default, so an injected clock or a test double never trips it).
     """
 
     def __init__(
@@ -112,6 +116,7 @@ class ControlLoop:
         state_path: Path | None = None,
         on_cycle: Callable[[LoopStatus], None] | None = None,
         phase: float = 0.0,
+        check_speed: bool = False,
     ) -> None:
         if not (math.isfinite(speed) and speed > 0):
             raise ValueError(f"speed must be > 0, got {speed!r}")
@@ -124,7 +129,7 @@ class ControlLoop:
         self.clock = clock or MonotonicClock()
         self.speed = float(speed)
         self.wall_period = config.period_s / self.speed
-        self.plan = SignalPlan.from_config(config)
+        self.plan = SignalPlan.from_config(config, plant_time=check_speed)
         if state_path is None and config.persistence.path is not None:
             state_path = Path(config.persistence.path)
         self.phase = phase

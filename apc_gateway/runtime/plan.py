@@ -72,8 +72,13 @@ class SignalPlan:
     plant_time: str | None = None
 
     @classmethod
-    def from_config(cls, config: LoopConfig) -> SignalPlan:
-        """Derive the plan of a loop file."""
+    def from_config(cls, config: LoopConfig, *, plant_time: bool = False) -> SignalPlan:
+        """Derive the plan of a loop file.
+
+        ``plant_time``: also read the plant's clock when the loop file names one
+        (``[plant] time_modbus``/``time_node``; the service's loops compare it with their
+        speed, :class:`~apc_gateway.runtime.speed_check.SpeedCheck`).
+        """
         modbus = config.plant.protocol == "modbus"
 
         def has(reg: object, node: object) -> bool:
@@ -113,7 +118,8 @@ class SignalPlan:
             },
             plant_time=(
                 PLANT_TIME
-                if (config.plant.time_modbus if modbus else config.plant.time_node) is not None
+                if plant_time
+                and (config.plant.time_modbus if modbus else config.plant.time_node) is not None
                 else None
             ),
         )

@@ -66,6 +66,8 @@ class SpeedCheck:
             return None
         self._start = (wall_s, plant_s)
         rate = (plant_s - p0) / (wall_s - w0)
+        if rate <= 0:  # a clock that does not move is no clock (paused, or not a clock)
+            return None
         self.measured = rate
         off = abs(rate / self.speed - 1.0) > TOLERANCE
         if off and not self.mismatch:
@@ -83,4 +85,4 @@ class SpeedCheck:
 
 def _round(rate: float) -> str:
     """A speed factor as one would type it (20, 0.5, 2.5)."""
-    return f"{rate:.0f}" if rate >= 5 else f"{rate:.2g}"
+    return f"{rate:.0f}" if rate >= 5 else f"{rate:.2g}"  # 0 < rate

@@ -143,7 +143,9 @@ def test_scenario_events_name_the_valve_changes() -> None:
 def test_bench_quality_refuses_an_unknown_scenario(capsys) -> None:
     assert main(["bench", "quality", "--scenario", "nope"]) == 2
     err = capsys.readouterr().err
-    assert err.startswith("apc-gateway bench quality: --scenario: unknown nope; known: ")
+    assert err.startswith(
+        "apc-gateway bench quality: unknown scenario 'nope'; bench quality takes: "
+    )
     assert "drone-waypoints" in err and "nmp-johansson-plus" in err
 
 

@@ -41,3 +41,9 @@ def test_a_plant_restart_or_bad_values_restart_the_window():
     assert check.feed(3.5, math.nan) is None
     assert check.feed(3.5, 2.5) is None  # 2.5 s of plant time in 2.5 s: matches
     assert not check.mismatch
+
+
+def test_a_clock_that_does_not_move_is_not_judged():
+    check = SpeedCheck(20.0, window_s=2.0)
+    assert [check.feed(0.1 * k, 42.0) for k in range(100)] == [None] * 100
+    assert not check.mismatch and check.measured is None
