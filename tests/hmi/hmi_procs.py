@@ -138,6 +138,9 @@ def tank_file(tmp: Path, loop: str, modbus: int, zenoh: int, *, commands: bool =
     text = text.replace("port = 5020", f"port = {modbus}")
     text = text.replace('path = "state/quadtank.json"', f'path = "state/{loop}.json"')
     text = text.replace('listen = ["tcp/127.0.0.1:7447"]', f'listen = ["tcp/127.0.0.1:{zenoh}"]')
+    # a shared 2-core machine can stall a 50 ms cycle for a few hundred ms: the scenario
+    # is about the HMI, so a loop in AUTO rides out 3 s of failed reads before HOLD
+    text = text.replace("bad_cycles_to_hold = 3", "bad_cycles_to_hold = 60")
     if commands:
         text += "\n[telemetry.commands]\nenabled = true\n"
     path = tmp / f"{loop}.toml"
