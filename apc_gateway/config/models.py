@@ -200,6 +200,10 @@ class ModbusPlant(_Model):
     reconnect_max_s: Seconds = 10.0
     word_order: Literal["big", "little"] = "big"
     max_block: Annotated[int, Field(ge=1, le=125)] = 120
+    write_read: Literal["off", "fc23"] = "off"
+    """``"fc23"``: write the holding registers and read the holding block in one Read/Write
+    Multiple Registers request (function 23) where the PLC supports it; the block then
+    serves the next cycle's read (see ``docs/performance.md``)."""
 
     @model_validator(mode="after")
     def _backoff(self) -> ModbusPlant:
