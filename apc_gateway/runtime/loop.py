@@ -29,7 +29,7 @@ from apc_gateway.control.errors import ControlError
 from apc_gateway.fieldbus.base import FieldbusAdapter, FieldbusError, Quality, Reading
 from apc_gateway.telemetry.base import NullSink, TelemetrySink
 
-from .clock import Clock, MonotonicClock
+from .clock import Clock, MonotonicClock, StopWaker
 from .commands import AckCommand, CommandInbox, ModeCommand, SetpointCommand
 from .controller_factory import build_controller
 from .fault_book import FaultBook
@@ -210,11 +210,12 @@ class ControlLoop:
         schedule = PeriodicSchedule(
             self.wall_period, self.clock.now() + self.phase * self.wall_period
         )
+        waker = StopWaker(stop, self.clock)
         try:
             with contextlib.suppress(FieldbusError):  # the cycles retry, with backoff
                 await self._guarded("connect", self.adapter.connect())
             while not stop.is_set():
-                await self.clock.sleep_until(schedule.deadline, stop)
+                await waker.sleep_until(schedule.deadline)
                 if stop.is_set():
                     break
                 started = self.clock.now()
@@ -242,6 +243,7 @@ class ControlLoop:
                             raise
                         self.faults.raise_("callback", f"cycle callback failed: {exc!r}"[:300])
         finally:
+            waker.close()
             await self.shutdown()
 
     async def _guarded(self, what: str, call: Any) -> Any:

@@ -5,6 +5,8 @@ from __future__ import annotations
 import math
 from typing import TYPE_CHECKING, Any
 
+from apc_gateway.telemetry.base import CycleRecord
+
 if TYPE_CHECKING:
     from .loop import ControlLoop
 
@@ -12,11 +14,17 @@ __all__ = ["snapshot", "telemetry_record"]
 
 
 def _num(v: float | None) -> float | None:
-    return float(v) if v is not None and math.isfinite(v) else None
+    if v is None:
+        return None
+    x = float(v)
+    return x if math.isfinite(x) else None
 
 
-def telemetry_record(loop: ControlLoop, have_reading: bool) -> dict[str, Any]:
+def telemetry_record(loop: ControlLoop, have_reading: bool) -> CycleRecord:
     """The cycle part of an ``apc-gateway/telemetry/1`` record (the sink stamps the rest).
+
+    Built directly as plain JSON values (a :class:`CycleRecord`), so the sink encodes it
+    without validating it again.
 
     Parameters
     ----------
@@ -28,24 +36,24 @@ def telemetry_record(loop: ControlLoop, have_reading: bool) -> dict[str, Any]:
     ctrl = loop.controller
     diag = ctrl.diagnostics if ctrl is not None else None
     outputs = loop.plan.outputs
-    return {
-        "time": loop.clock.wall(),
-        "cycle": st.cycles,
-        "mode": st.mode.name,
-        "y": {k: _num(v) for k, v in st.y.items()},
-        "ysp": {k: _num(v) for k, v in st.ysp.items()},
-        "u": {k: _num(v) for k, v in st.u.items()},
-        "quality": dict(st.quality) if have_reading else dict.fromkeys(outputs, "BAD"),
-        "prediction_error": (
-            dict(zip(outputs, (_num(v) for v in diag.prediction_error), strict=True))
-            if diag
-            else {}
-        ),
-        "trace_p": _num(diag.trace_p) if diag else None,
-        "resets": diag.resets if diag else 0,
-        "latency_ms": st.latency_ms,
-        "overruns": st.overruns,
-    }
+    if diag is not None:
+        errors = {k: _num(v) for k, v in zip(outputs, diag.prediction_error, strict=True)}
+    else:
+        errors = {}
+    return CycleRecord(
+        time=loop.clock.wall(),
+        cycle=st.cycles,
+        mode=st.mode.name,
+        y={k: _num(v) for k, v in st.y.items()},
+        ysp={k: _num(v) for k, v in st.ysp.items()},
+        u={k: _num(v) for k, v in st.u.items()},
+        quality=dict(st.quality) if have_reading else dict.fromkeys(outputs, "BAD"),
+        prediction_error=errors,
+        trace_p=_num(diag.trace_p) if diag else None,
+        resets=int(diag.resets) if diag else 0,
+        latency_ms=max(0.0, float(st.latency_ms)),
+        overruns=int(st.overruns),
+    )
 
 
 def snapshot(loop: ControlLoop) -> dict[str, Any]:

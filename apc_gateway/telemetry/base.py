@@ -9,7 +9,7 @@ from __future__ import annotations
 from collections.abc import Callable, Mapping
 from typing import Any, Protocol, runtime_checkable
 
-__all__ = ["CommandCallback", "NullSink", "StateProvider", "TelemetrySink"]
+__all__ = ["CommandCallback", "CycleRecord", "NullSink", "StateProvider", "TelemetrySink"]
 
 StateProvider = Callable[[], Mapping[str, Any]]
 """Returns the current state and model of a loop (answer of the state query)."""
@@ -23,6 +23,19 @@ and `source` who sent it if the transport says so (a Zenoh session id, self-decl
 the sender and not authenticated), else ``""``. Called on the asyncio loop that was running
 when the loop was registered.
 """
+
+
+class CycleRecord(dict[str, Any]):
+    """The cycle part of a telemetry record as the control loop builds it.
+
+    A plain ``dict`` whose values are already what the schema
+    (``apc-gateway/telemetry/1``) allows: ``str`` mode and quality names, ``int``
+    counters, ``float`` or ``None`` numbers (never NaN or inf), flat ``dict`` of those
+    by signal name. A sink may encode it without validating it again; any other mapping
+    it validates first.
+    """
+
+    __slots__ = ()
 
 
 @runtime_checkable

@@ -53,6 +53,7 @@ __all__ = [
     "alive_key",
     "command_key",
     "encode",
+    "encode_cycle_record",
     "event_record",
     "events_key",
     "key_expr",
@@ -559,3 +560,48 @@ def encode(obj: Any) -> bytes:
     return json.dumps(
         to_jsonable(obj), separators=(",", ":"), ensure_ascii=False, allow_nan=False
     ).encode("utf-8")
+
+
+_DUMPS = json.JSONEncoder(separators=(",", ":"), ensure_ascii=False, allow_nan=False).encode
+
+
+def encode_cycle_record(
+    fields: Mapping[str, Any], site: str, loop: str, seq: int, dropped: int, now: float
+) -> bytes:
+    """Encode a loop's own cycle record with the sink's header, without re-validating it.
+
+    Parameters
+    ----------
+    fields : Mapping[str, Any]
+        A :class:`~apc_gateway.telemetry.base.CycleRecord`: the cycle fields of
+        :func:`telemetry_record` as plain JSON values (``time`` optional).
+    site, loop : str
+        Names (validated by the sink when the loop was first seen).
+    seq, dropped : int
+        Stamped by the sink.
+    now : float
+        Wall time of the hand-off (used when `fields` has no ``time``).
+
+    Returns
+    -------
+    bytes
+        The same bytes :func:`encode` gives for the validated record.
+
+    Raises
+    ------
+    ValueError, TypeError
+        A value JSON cannot represent (NaN, a numpy type): the record was not what it
+        claimed to be.
+    """
+    record = {
+        "schema": TELEMETRY_SCHEMA,
+        "site": site,
+        "loop": loop,
+        "seq": seq,
+        "time": fields.get("time", now),
+    }
+    for key, value in fields.items():
+        if key not in record:
+            record[key] = value
+    record["dropped"] = dropped
+    return _DUMPS(record).encode("utf-8")

@@ -17,12 +17,14 @@ Threads and blocking
 ``publish_telemetry`` / ``publish_event`` only append a reference to a bounded queue
 (one for telemetry, a smaller one for events) under a lock: about a microsecond, never a
 wait. When a queue is full the *oldest* entry is discarded and counted in
-:attr:`ZenohSink.dropped` (the freshest state is what an operator wants). Telemetry does
-not wake the publisher thread, which polls every ``flush_interval`` (10 ms; waking a
-thread would cost the control loop about 20 us per call), unless its queue is half
-full; an event wakes it at once. One daemon thread per sink takes events first, then
-telemetry, builds the records
-(:func:`~apc_gateway.telemetry.records.telemetry_record`), encodes them and calls
+:attr:`ZenohSink.dropped` (the freshest state is what an operator wants). The hand-off
+is batched and never polled: the publisher thread sleeps on a condition while both
+queues are empty, the first record queued after that wakes it (one notify), and once
+awake it takes everything queued in one go and publishes the batch, so records that
+arrive while it works cost no wake-up at all. One daemon thread per sink takes events
+first, then telemetry, builds and encodes the records (a record made by the loop itself,
+:class:`~apc_gateway.telemetry.base.CycleRecord`, is encoded directly; anything else is
+validated by :func:`~apc_gateway.telemetry.records.telemetry_record` first) and calls
 ``Publisher.put``; working through a backlog it offers the GIL to other threads every
 0.5 ms (else the loop could wait a whole 5 ms switch interval for it). Zenoh's own
 congestion drop happens inside ``put`` (it waits at most
@@ -92,13 +94,14 @@ from typing import Any, Final, Literal
 
 import zenoh
 
-from .base import CommandCallback, StateProvider
+from .base import CommandCallback, CycleRecord, StateProvider
 from .records import (
     EVENT_SCHEMA,
     TELEMETRY_SCHEMA,
     alive_key,
     command_key,
     encode,
+    encode_cycle_record,
     event_record,
     events_key,
     state_key,
@@ -479,10 +482,6 @@ class ZenohSink:
         Bound of the telemetry queue (records); the oldest is dropped when full.
     event_queue_size : int
         Bound of the event queue (events; served before telemetry).
-    flush_interval : float
-        How often (s) the publisher thread looks for queued telemetry, i.e. the most
-        telemetry is delayed by the sink. Telemetry does not wake the thread (waking a
-        thread costs the caller about 20 us) unless the queue is half full; events do.
     close_timeout : float
         Default time (s) :meth:`close` spends flushing queued records and joining the
         publisher thread.
@@ -513,7 +512,6 @@ class ZenohSink:
         *,
         queue_size: int = 1024,
         event_queue_size: int = 256,
-        flush_interval: float = 0.01,
         close_timeout: float = 1.0,
     ) -> None:
         if not isinstance(settings, ZenohSettings):
@@ -521,15 +519,12 @@ class ZenohSink:
         for name, size in (("queue_size", queue_size), ("event_queue_size", event_queue_size)):
             if isinstance(size, bool) or not isinstance(size, int) or size < 1:
                 raise ValueError(f"{name} must be an integer >= 1, got {size!r}")
-        if not 0 < flush_interval <= 1:
-            raise ValueError(f"flush_interval must be in (0, 1] s, got {flush_interval!r}")
         if not close_timeout >= 0:
             raise ValueError(f"close_timeout must be >= 0 s, got {close_timeout!r}")
         self._settings = settings
         self._site = settings.site
         self._close_timeout = float(close_timeout)
-        self._flush_interval = float(flush_interval)
-        self._notify_at = queue_size // 2
+        self._parked = False  # the publisher thread waits for work (under _cond)
         self._pid = os.getpid()
         self._cond = threading.Condition(threading.Lock())
         self._telemetry: deque[_Item] = deque(maxlen=queue_size)
@@ -680,7 +675,8 @@ class ZenohSink:
             if queued == self._telemetry.maxlen:
                 self._overflow += 1  # append() below discards the oldest
             self._telemetry.append((loop, seq, now, record))
-            if queued >= self._notify_at:  # a burst: don't wait for the next poll
+            if self._parked:  # the first record of a batch wakes the thread
+                self._parked = False
                 self._cond.notify()
 
     def publish_event(self, loop: str, event: Mapping[str, Any]) -> None:
@@ -709,7 +705,9 @@ class ZenohSink:
             if len(self._events) == self._events.maxlen:
                 self._overflow += 1
             self._events.append((loop, seq, now, event))
-            self._cond.notify()
+            if self._parked:
+                self._parked = False
+                self._cond.notify()
 
     @property
     def dropped(self) -> int:
@@ -924,28 +922,26 @@ class ZenohSink:
             logger.debug("could not answer a state query of loop %r: %s", reg.loop, _clean(exc))
 
     def _run(self) -> None:
-        """Publisher thread: drain events first, then telemetry, until stopped."""
+        """Publisher thread: take every queued record in one go, events first, until stopped."""
         overflow_seen = 0
         overflowing = False
         last_yield = time.perf_counter()
         while True:
             with self._cond:
-                if not self._events and not self._telemetry and not self._stopping:
-                    # telemetry does not notify (waking a thread costs the caller ~20 us):
-                    # poll for it every flush_interval; events and close() notify.
-                    self._cond.wait(self._flush_interval)
+                while not self._events and not self._telemetry and not self._stopping:
+                    self._parked = True  # the next record notifies (not polled)
+                    self._cond.wait()
                     last_yield = time.perf_counter()  # waiting released the GIL
-                    continue
+                self._parked = False
+                if not self._events and not self._telemetry:
+                    break  # stopping and flushed
                 if self._stopping and time.monotonic() > self._flush_deadline:
                     break
-                if self._events:
-                    stream, item = "events", self._events.popleft()
-                elif self._telemetry:
-                    stream, item = "telemetry", self._telemetry.popleft()
-                else:
-                    break  # stopping and flushed
+                batch = [("events", item) for item in self._events]
+                batch += [("telemetry", item) for item in self._telemetry]
+                self._events.clear()
+                self._telemetry.clear()
                 overflow = self._overflow
-                drained = not self._telemetry and not self._events
             if overflow != overflow_seen:
                 if not overflowing:
                     logger.warning(
@@ -954,19 +950,31 @@ class ZenohSink:
                     )
                     overflowing = True
                 overflow_seen = overflow
-            elif overflowing and drained:
-                logger.info("telemetry queue drained (%d records dropped so far)", overflow)
-                overflowing = False
-            self._handle(stream, item)
-            now = time.perf_counter()
-            if now - last_yield >= _GIL_SLICE:
-                # Working through a backlog, this thread would keep the GIL for the whole
-                # switch interval (5 ms) whenever the control loop wants it: hand it over.
-                time.sleep(0)
-                last_yield = time.perf_counter()
+            for k, (stream, item) in enumerate(batch):
+                if self._stopping and time.monotonic() > self._flush_deadline:
+                    with self._cond:
+                        self._discarded += len(batch) - k
+                    return
+                self._handle(stream, item)
+                now = time.perf_counter()
+                if now - last_yield >= _GIL_SLICE:
+                    # Working through a backlog, this thread would keep the GIL for the
+                    # whole switch interval (5 ms) whenever the control loop wants it.
+                    time.sleep(0)
+                    last_yield = time.perf_counter()
+            if overflowing:
+                with self._cond:
+                    drained = not self._telemetry and not self._events
+                    overflow = self._overflow
+                if drained and overflow == overflow_seen:
+                    logger.info("telemetry queue drained (%d records dropped so far)", overflow)
+                    overflowing = False
 
     def _build(self, stream: str, item: _Item) -> bytes:
         loop, seq, now, fields = item
+        if stream == "telemetry" and type(fields) is CycleRecord:
+            # the loop's own record: plain JSON values of the schema, encoded directly
+            return encode_cycle_record(fields, self._site, loop, seq, self.dropped, now)
         given = {k: v for k, v in fields.items() if k not in _STAMPED}
         given.setdefault("time", now)
         if stream == "telemetry":

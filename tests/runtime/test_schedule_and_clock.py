@@ -33,3 +33,50 @@ async def test_manual_clock_jumps_to_deadlines():
     assert clock.now() == 7.5
     await clock.sleep_until(6.0)  # in the past: no jump back
     assert clock.now() == 7.5
+
+
+async def test_stop_waker_ends_a_long_sleep_when_stop_is_set():
+    import asyncio
+    import time
+
+    from apc_gateway.runtime import MonotonicClock
+    from apc_gateway.runtime.clock import StopWaker
+
+    stop = asyncio.Event()
+    waker = StopWaker(stop, MonotonicClock())
+    try:
+        await waker.sleep_until(time.monotonic() + 0.01)  # a plain sleep to the deadline
+        asyncio.get_running_loop().call_later(0.05, stop.set)
+        t0 = time.monotonic()
+        await waker.sleep_until(time.monotonic() + 30.0)
+        assert time.monotonic() - t0 < 5.0  # woken by the stop request, not the deadline
+        assert asyncio.current_task().cancelling() == 0  # its own cancellation is undone
+        await waker.sleep_until(time.monotonic() + 30.0)  # stop is set: returns at once
+    finally:
+        waker.close()
+
+
+async def test_stop_waker_lets_a_foreign_cancellation_through():
+    import asyncio
+    import time
+
+    from apc_gateway.runtime import MonotonicClock
+    from apc_gateway.runtime.clock import StopWaker
+
+    stop = asyncio.Event()
+    entered = asyncio.Event()
+
+    async def sleeper() -> None:
+        waker = StopWaker(stop, MonotonicClock())
+        try:
+            entered.set()
+            await waker.sleep_until(time.monotonic() + 30.0)
+        finally:
+            waker.close()
+
+    task = asyncio.create_task(sleeper())
+    await entered.wait()
+    await asyncio.sleep(0.01)
+    task.cancel()
+    with pytest.raises(asyncio.CancelledError):
+        await task

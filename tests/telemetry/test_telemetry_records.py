@@ -394,3 +394,31 @@ def test_the_documented_examples_and_fields_match_the_schemas() -> None:
     for schema in (records.TELEMETRY_JSON_SCHEMA, records.EVENT_JSON_SCHEMA):
         for name in schema["properties"]:
             assert f"`{name}`" in doc, f"docs/telemetry.md does not describe {name!r}"
+
+
+def test_a_cycle_record_encodes_to_the_bytes_of_the_validated_record() -> None:
+    from apc_gateway.telemetry.base import CycleRecord
+    from apc_gateway.telemetry.records import encode_cycle_record
+
+    fields = CycleRecord(
+        time=1.7e9 + 0.25,
+        cycle=12,
+        mode="AUTO",
+        y={"y1": 5.5, "y2": None},
+        ysp={"y1": 5.0, "y2": 3.5},
+        u={"v1": 2.5, "v2": 0.0},
+        quality={"y1": "GOOD", "y2": "BAD"},
+        prediction_error={"y1": 0.01, "y2": None},
+        trace_p=3.25,
+        resets=1,
+        latency_ms=0.75,
+        overruns=0,
+    )
+    direct = encode_cycle_record(fields, "lab", "tank", 7, 3, 1.0)
+    record = records.telemetry_record(site="lab", loop="tank", seq=7, dropped=3, **fields)
+    validated = records.encode(record)
+    assert direct == validated
+    no_time = CycleRecord({k: v for k, v in fields.items() if k != "time"})
+    assert json.loads(encode_cycle_record(no_time, "lab", "tank", 7, 3, 42.0))["time"] == 42.0
+    with pytest.raises(ValueError):
+        encode_cycle_record(CycleRecord(fields, trace_p=float("nan")), "lab", "tank", 7, 3, 1.0)

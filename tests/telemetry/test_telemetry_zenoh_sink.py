@@ -157,8 +157,6 @@ def test_bad_queue_sizes_are_refused(settings: ZenohSettings, size: Any) -> None
 @pytest.mark.parametrize(
     ("kwargs", "match"),
     [
-        ({"flush_interval": 0}, "flush_interval"),
-        ({"flush_interval": 5}, "flush_interval"),
         ({"close_timeout": -1}, "close_timeout"),
         ({"event_queue_size": 0}, "event_queue_size"),
     ],
