@@ -8,6 +8,7 @@
 ``apc-gateway tail``              live table of the loops' Zenoh telemetry
 ``apc-gateway simulate``          offline closed loop against in-process plant models
 ``apc-gateway bench controller``  time one adaptive MIMO-APC step (and a reference MPC)
+``apc-gateway bench gateway``     gateway CPU per cycle beside the raw-client floor
 
 A user mistake (a bad argument) prints one line naming what was wrong and exits 2; no
 traceback.
@@ -193,14 +194,33 @@ def _build_parser() -> argparse.ArgumentParser:
         metavar="N",
         help="robustness draws (default 100 for all scenarios, 0 with --scenario)",
     )
-    gw = bsub.add_parser("gateway", help="N tank loops against emulators at 100 ms")
+    gw = bsub.add_parser(
+        "gateway", help="what a cycle of N tank loops costs the gateway, beside the raw floor"
+    )
     gw.add_argument(
         "--loops",
         type=_positive_int,
         action="append",
         help="loop count of a run (repeatable; default 1, 10 and 100)",
     )
-    gw.add_argument("--duration", type=_positive_float, default=15.0, help="measured s per run")
+    gw.add_argument("--duration", type=_positive_float, default=10.0, help="measured s per block")
+    gw.add_argument("--warmup", type=_positive_float, default=3.0, help="settling s per block")
+    gw.add_argument(
+        "--blocks", type=_positive_int, default=3, help="interleaved gateway/floor blocks"
+    )
+    gw.add_argument(
+        "--layout",
+        choices=("3req", "fc23", "1req"),
+        default="3req",
+        help="3req: the tank file as shipped; fc23: write_read = 'fc23' (2 requests); "
+        "1req: measurements mirrored into holding registers (1 request)",
+    )
+    gw.add_argument(
+        "--baseline",
+        type=Path,
+        metavar="DIR",
+        help="also run the gateway of another checkout (its apc_gateway on PYTHONPATH)",
+    )
     gw.add_argument("--no-telemetry", action="store_true", help="no Zenoh session")
     gw.add_argument("--json", action="store_true", help="print one JSON object")
     return parser
@@ -648,38 +668,41 @@ def _cmd_bench_gateway(args: argparse.Namespace) -> int:
     from apc_gateway.bench.gateway import run_gateway_bench
 
     counts = tuple(args.loops or (1, 10, 100))
-    runs = run_gateway_bench(counts, args.duration, telemetry=not args.no_telemetry)
+    runs = run_gateway_bench(
+        counts,
+        args.duration,
+        telemetry=not args.no_telemetry,
+        layout=args.layout,
+        warmup_s=args.warmup,
+        blocks=args.blocks,
+        baseline=args.baseline,
+    )
     if args.json:
         print(json.dumps({"runs": [r.as_json() for r in runs]}))
         return 0
-    print("N tank loops in AUTO against N emulators (child process), period 100 ms;")
-    print("latency = read -> compute -> write of one cycle; raw RTT = bare-socket Modbus request")
-    head = (
-        "loops",
-        "cycles",
-        "req/cyc",
-        "lat p50",
-        "lat p99",
-        "jit p99",
-        "missed",
-        "CPU",
-        "raw RTT",
-        "raw b2b",
-        "lat/raw",
-    )
     print(
-        "{:>5s} {:>7s} {:>7s} {:>8s} {:>8s} {:>8s} {:>6s} {:>6s} {:>8s} {:>8s} {:>7s}".format(*head)
+        f"N tank loops in AUTO at a 100 ms period, layout {args.layout}, telemetry "
+        f"{'off' if args.no_telemetry else 'on'}; the gateway and the raw-client floor (same "
+        f"requests) pinned to one core in {args.blocks} interleaved blocks, the responders "
+        "to another; CPU per cycle = process CPU / cycles (medians over the blocks)"
     )
+    head = ["loops", "req/cyc", "CPU us", "floor us", "x floor", "loops/core", "missed"]
+    head += ["lat p50", "lat p99", "jit p50", "jit p99"]
+    if args.baseline is not None:
+        head += ["before us", "x before"]
+    print(" ".join(f"{h:>10s}" for h in head))
     for r in runs:
-        print(
-            f"{r.loops:5d} {r.cycles:7d} {r.requests_per_cycle:7.2f} {r.latency_p50_ms:8.3f} "
-            f"{r.latency_p99_ms:8.3f} {r.jitter_p99_ms:8.3f} {r.missed_cycles:6d} "
-            f"{r.cpu_share:6.3f} {r.raw_rtt_p50_ms:8.3f} {r.raw_rtt_back_to_back_p50_ms:8.3f} "
-            f"{r.latency_p50_ms / r.raw_rtt_p50_ms:7.2f}"
-        )
-    print("(ms; raw RTT = one bare request paced at the period during the run, raw b2b =")
-    print(" back to back before it; lat/raw = cycle latency in raw round trips; CPU = this")
-    print(" process's CPU seconds per wall second)")
+        row = [f"{r.loops:10d}", f"{r.requests_per_cycle:10.2f}", f"{r.cpu_us_per_cycle:10.0f}"]
+        row += [f"{r.floor_cpu_us_per_cycle:10.0f}", f"{r.ratio:10.2f}"]
+        row += [f"{r.loops_per_core:10.0f}", f"{r.missed_cycles:10d}"]
+        row += [f"{v:10.2f}" for v in (r.latency_p50_ms, r.latency_p99_ms)]
+        row += [f"{v:10.2f}" for v in (r.jitter_p50_ms, r.jitter_p99_ms)]
+        if r.baseline_cpu_us_per_cycle is not None:
+            b = r.baseline_cpu_us_per_cycle
+            row += [f"{b:10.0f}", f"{r.cpu_us_per_cycle / b:10.2f}"]
+        print(" ".join(row))
+    print("(ms for latency = read -> compute -> write, jitter = start after the deadline;")
+    print(" loops/core = 100 ms / CPU per cycle; a shared machine: compare within a run)")
     return 0
 
 

@@ -126,6 +126,13 @@ def _parser() -> _Parser:
         help="Modbus unit id, 1-247 (default 1)",
     )
     p.add_argument(
+        "--holding-mirror",
+        action="store_true",
+        help="Modbus: also serve the measurements and applied commands as read-only holding "
+        "registers after the writable ones (one Read/Write Multiple Registers request per "
+        "cycle; docs/performance.md)",
+    )
+    p.add_argument(
         "--opcua", type=_opcua_url, metavar="URL", help="serve OPC UA on opc.tcp://HOST:PORT/PATH"
     )
     sec = p.add_argument_group(
@@ -392,6 +399,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         runner,
         modbus=args.modbus,
         device_id=args.device_id,
+        holding_mirror=args.holding_mirror,
         opcua=args.opcua,
         opcua_security=security,
         control=args.control,

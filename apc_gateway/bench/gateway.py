@@ -1,216 +1,76 @@
-"""``apc-gateway bench gateway``: N tank loops against emulators at a 100 ms period.
+"""``apc-gateway bench gateway``: what a cycle of N tank loops costs the gateway.
 
-For N = 1, 10, 100 it starts N quadruple-tank emulators (real Modbus TCP servers on
-loopback) in a child process, runs N loops of the shipped tank file in AUTO in this
-process (real Modbus clients, one real Zenoh session) for a fixed wall time and reports:
+For each loop count N it starts cheap Modbus responders (:mod:`.responder`: the tank's
+register map and plant model, no pymodbus; one process per 50 loops) pinned to one core,
+and then, pinned to the other core, in interleaved blocks:
 
-* read->compute->write latency per cycle, p50 and p99 (ms): from the start of the read to
-  the end of the write, as the loop measures it;
-* schedule jitter p99 (ms): how late cycles start after their absolute deadline;
-* missed cycles: deadline slots skipped because a cycle overran;
-* CPU share of this process (CPU seconds / wall seconds; 1.0 = one core);
-* and, in the same run against the same server, the raw Modbus round trip: a bare socket
-  sending a hand-made "read input registers" frame and waiting for the answer (p50, ms),
-  paced at the loop period during the measurement (``raw_rtt_p50_ms``: each request pays
-  the same process wake-ups a cycle's requests pay) and back to back before it.
+* the gateway (:mod:`.worker`): N loops of the packaged tank file in AUTO, real Modbus
+  adapters, one real Zenoh session when telemetry is on, at a 100 ms period
+  (``--speed 10``), staggered phases;
+* the raw-client floor (:mod:`.floor`): the same requests per cycle on the same
+  deadlines from a bare asyncio protocol with ``struct``;
+* optionally the gateway of another checkout (``--baseline DIR``, on ``PYTHONPATH``),
+  the "before" of a change.
 
-Loops are started at staggered phases (loop k of N begins k/N of a period late), so N
-loops spread their requests over the period instead of all firing at once.
+Each reports the CPU seconds of its process over the measured window; the figures are
+medians over the blocks: gateway CPU per cycle (us, all threads), the floor's, their
+ratio, loops per core at 100 ms (100 ms / CPU per cycle), missed cycles, latency
+(read -> compute -> write of a cycle) and schedule jitter p50/p99, requests per cycle.
+A shared machine makes absolute times drift between runs: compare within a run.
 """
 
 from __future__ import annotations
 
-import asyncio
 import json
+import math
+import os
 import socket
-import struct
 import subprocess
 import sys
-import threading
-import time
+from collections.abc import Sequence
 from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 
-from apc_gateway.app import LoopSpec, run_service
 from apc_gateway.config import load_loop_config
-from apc_gateway.configs_data import QUADTANK_MODBUS, packaged_loop_file
-from apc_gateway.runtime import ControlLoop, LoopStatus
+from apc_gateway.configs_data import QUADTANK_MODBUS, QUADTANK_MODBUS_1REQ, packaged_loop_file
 
-__all__ = ["GatewayRun", "raw_modbus_rtt_ms", "run_gateway_bench"]
+__all__ = ["GatewayRun", "cycle_requests", "run_gateway_bench"]
 
 _CONFIG = packaged_loop_file(QUADTANK_MODBUS)  # configs/quadtank-modbus.toml, packaged
+_HERE = Path(__file__).resolve().parent
+_LOOPS_PER_RESPONDER = 50
+_SPEED = 10.0  # the tank file's 1 s period runs every 100 ms
 
 
 @dataclass(frozen=True)
 class GatewayRun:
-    """Figures of one run (times in ms)."""
+    """Figures of one loop count (medians over the blocks; times in ms unless ``_us``)."""
 
     loops: int
     period_ms: float
+    layout: str
+    requests_per_cycle: float
+    cpu_us_per_cycle: float
+    floor_cpu_us_per_cycle: float
+    ratio: float
+    loops_per_core: float
+    baseline_cpu_us_per_cycle: float | None
+    missed_cycles: int
     latency_p50_ms: float
     latency_p99_ms: float
+    jitter_p50_ms: float
     jitter_p99_ms: float
-    missed_cycles: int
     cpu_share: float
-    raw_rtt_p50_ms: float
-    raw_rtt_back_to_back_p50_ms: float
-    requests_per_cycle: float
     cycles: int
+    blocks: int
+    modes: dict[str, int]
 
-    def as_json(self) -> dict[str, float | int]:
+    def as_json(self) -> dict[str, Any]:
         """The JSON object of this run."""
         return {k: (round(v, 4) if isinstance(v, float) else v) for k, v in self.__dict__.items()}
-
-
-def raw_modbus_rtt_ms(
-    host: str,
-    port: int,
-    requests: int = 500,
-    *,
-    pace_s: float = 0.0,
-    stop: threading.Event | None = None,
-) -> float:
-    """Median round trip (ms) of a bare Modbus TCP "read input registers 4-7" request.
-
-    ``pace_s`` waits between requests (a loop's period makes each request find both
-    processes asleep, which costs wake-up latency that back-to-back requests do not pay);
-    ``stop`` ends the series early.
-    """
-    with socket.create_connection((host, port), timeout=2.0) as sock:
-        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-        times = []
-        for tid in range(1, requests + 1):
-            if stop is not None and stop.is_set():
-                break
-            # MBAP: transaction id, protocol 0, length 6, unit 1; PDU: fc 4, address 4, count 4
-            frame = struct.pack(">HHHBBHH", tid & 0xFFFF, 0, 6, 1, 4, 4, 4)
-            t0 = time.perf_counter()
-            sock.sendall(frame)
-            need, got = 9 + 8, b""
-            while len(got) < need:
-                chunk = sock.recv(need - len(got))
-                if not chunk:
-                    raise ConnectionError("server closed the connection")
-                got += chunk
-            times.append(time.perf_counter() - t0)
-            if struct.unpack(">H", got[:2])[0] != tid & 0xFFFF:
-                raise ConnectionError("transaction id mismatch")
-            if pace_s:
-                time.sleep(pace_s)
-    return 1e3 * float(np.median(times[len(times) // 10 :]))
-
-
-async def _one_run(count: int, duration_s: float, telemetry: bool, zenoh_port: int) -> GatewayRun:
-    speed = 10.0  # the tank file's 1 s period runs every 100 ms
-    host_proc = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "apc_gateway.bench.emulator_host",
-            "--count",
-            str(count),
-            "--speed",
-            str(speed),
-        ],
-        stdin=subprocess.PIPE,
-        stdout=subprocess.PIPE,
-        text=True,
-    )
-    try:
-        assert host_proc.stdout is not None
-        line = await asyncio.to_thread(host_proc.stdout.readline)
-        if not line:
-            raise RuntimeError("the emulator host did not start")
-        ports = json.loads(line)["ports"]
-        raw_b2b = raw_modbus_rtt_ms("127.0.0.1", ports[0])
-        base = load_loop_config(_CONFIG)
-        specs = []
-        for k, port in enumerate(ports):
-            cfg = base.model_copy(
-                update={
-                    "name": f"tank{k:03d}",
-                    "plant": base.plant.model_copy(update={"port": port}),
-                    "mode": base.mode.model_copy(update={"initial": "AUTO"}),
-                    "persistence": base.persistence.model_copy(update={"path": None}),
-                    "telemetry": base.telemetry.model_copy(
-                        update={
-                            "enabled": telemetry,
-                            "listen": [f"tcp/127.0.0.1:{zenoh_port}"],
-                            "queue_size": 10000,
-                        }
-                    ),
-                }
-            )
-            specs.append(LoopSpec(cfg, _CONFIG))
-        latency: list[float] = []
-        jitter: list[float] = []
-        loops: list[ControlLoop] = []
-        warm = {"done": False}
-
-        def on_cycle(_: str, st: LoopStatus) -> None:
-            if warm["done"]:
-                latency.append(st.latency_ms)
-                jitter.append(st.jitter_ms)
-
-        stop = asyncio.Event()
-        task = asyncio.create_task(
-            run_service(
-                specs,
-                stop=stop,
-                speed=speed,
-                telemetry=telemetry,
-                on_cycle=on_cycle,
-                loops_out=loops,
-            )
-        )
-        await asyncio.sleep(2.0)  # connect and settle; not measured
-        warm["done"] = True
-        missed0 = sum(lp.status.missed for lp in loops)
-        requests0 = sum(lp.adapter.stats.requests for lp in loops)  # type: ignore[attr-defined]
-        probe_stop = threading.Event()
-        # the bare-socket probe runs during the measurement, paced like a loop, against
-        # the first loop's server (in its own thread: its blocking waits cost no CPU here)
-        probe = asyncio.create_task(
-            asyncio.to_thread(
-                raw_modbus_rtt_ms,
-                "127.0.0.1",
-                ports[0],
-                100_000,
-                pace_s=base.period_s / speed,
-                stop=probe_stop,
-            )
-        )
-        cpu0, wall0 = time.process_time(), time.perf_counter()
-        await asyncio.sleep(duration_s)
-        cpu1, wall1 = time.process_time(), time.perf_counter()
-        probe_stop.set()
-        raw = await probe
-        missed = sum(lp.status.missed for lp in loops) - missed0
-        requests = sum(lp.adapter.stats.requests for lp in loops) - requests0  # type: ignore[attr-defined]
-        stop.set()
-        await task
-        return GatewayRun(
-            loops=count,
-            period_ms=1e3 / speed * base.period_s,
-            latency_p50_ms=float(np.percentile(latency, 50)),
-            latency_p99_ms=float(np.percentile(latency, 99)),
-            jitter_p99_ms=float(np.percentile(jitter, 99)),
-            missed_cycles=int(missed),
-            cpu_share=(cpu1 - cpu0) / (wall1 - wall0),
-            raw_rtt_p50_ms=raw,
-            raw_rtt_back_to_back_p50_ms=raw_b2b,
-            requests_per_cycle=requests / max(len(latency), 1),
-            cycles=len(latency),
-        )
-    finally:
-        if host_proc.stdin is not None:
-            host_proc.stdin.close()
-        try:
-            host_proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            host_proc.kill()
-            host_proc.wait()
 
 
 def _free_port() -> int:
@@ -219,8 +79,248 @@ def _free_port() -> int:
         return int(s.getsockname()[1])
 
 
+def _pinned(cpu: int | None) -> Any:
+    if cpu is None:
+        return None
+    return lambda: os.sched_setaffinity(0, {cpu})
+
+
+def _cores() -> tuple[int | None, int | None]:
+    """(gateway core, responder core), or (None, None) on a single core."""
+    cpus = sorted(os.sched_getaffinity(0))
+    return (cpus[0], cpus[1]) if len(cpus) >= 2 else (None, None)
+
+
+def config_for(layout: str) -> Path:
+    """The packaged loop file a layout runs (``"3req"``, ``"fc23"``: the tank file)."""
+    if layout == "1req":
+        return packaged_loop_file(QUADTANK_MODBUS_1REQ)
+    return _CONFIG
+
+
+def cycle_requests(layout: str) -> list[dict[str, Any]]:
+    """The Modbus requests of one AUTO cycle of the tank file in ``layout``, in order.
+
+    ``"3req"``: the file as shipped (read input block, read holding block, write);
+    ``"fc23"``: ``write_read = "fc23"`` (read input block; write + read holding block);
+    ``"1req"``: the one-request layout (measurements mirrored into holding registers).
+    """
+    from apc_gateway.app import build_adapter
+    from apc_gateway.fieldbus.modbus import lib
+    from apc_gateway.fieldbus.modbus.codec import encode_command
+    from apc_gateway.fieldbus.modbus.plan import group_writes
+    from apc_gateway.runtime.plan import HEARTBEAT
+
+    cfg = load_loop_config(config_for(layout))
+    if layout == "fc23":
+        cfg = cfg.model_copy(update={"plant": cfg.plant.model_copy(update={"write_read": "fc23"})})
+    adapter: Any = build_adapter(cfg)
+    wr = adapter.write_read_block
+    out: list[dict[str, Any]] = []
+    for b in adapter.read_plan:
+        if wr is None or b != wr:
+            out.append(
+                {"fc": lib.READ_FC[b.table], "address": b.address, "count": b.count, "regs": []}
+            )
+    writes = {i.name: i.initial if i.initial is not None else i.safe for i in cfg.inputs}
+    writes[HEARTBEAT] = 1.0
+    points = adapter._writes  # the adapter's own write points (by signal name)
+    encoded = [
+        (points[n], encode_command(points[n], v, cfg.plant.word_order)) for n, v in writes.items()
+    ]
+    groups = group_writes(encoded, 123, 1968)
+    carrier = max(groups, key=lambda g: len(g.payload)) if wr is not None else None
+    for g in groups:
+        if g is not carrier:
+            out.append(
+                {"fc": 16, "address": g.start, "count": len(g.payload), "regs": list(g.payload)}
+            )
+    if carrier is not None:
+        out.append(
+            {
+                "fc": 23,
+                "address": carrier.start,
+                "read": wr.address,
+                "count": wr.count,
+                "regs": list(carrier.payload),
+            }
+        )
+    return out
+
+
+def _child(
+    argv: list[str], cpu: int | None, env: dict[str, str] | None = None, timeout: float = 300
+) -> dict[str, Any]:
+    proc = subprocess.run(
+        argv,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        preexec_fn=_pinned(cpu),
+        env=env,
+        check=False,
+    )
+    lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("{")]
+    if proc.returncode != 0 or not lines:
+        raise RuntimeError(f"{argv[1]} failed ({proc.returncode}): {proc.stderr[-2000:]}")
+    return json.loads(lines[-1])
+
+
+def _one_count(
+    count: int,
+    *,
+    layout: str,
+    duration_s: float,
+    warmup_s: float,
+    blocks: int,
+    telemetry: bool,
+    baseline: Path | None,
+) -> GatewayRun:
+    gw_cpu, rsp_cpu = _cores()
+    responders: list[subprocess.Popen[str]] = []
+    try:
+        ports: list[int] = []
+        for k in range(math.ceil(count / _LOOPS_PER_RESPONDER)):
+            n = min(_LOOPS_PER_RESPONDER, count - k * _LOOPS_PER_RESPONDER)
+            argv = [sys.executable, "-m", "apc_gateway.bench.responder", "--count", str(n)]
+            argv += ["--speed", str(_SPEED)] + (["--mirror"] if layout == "1req" else [])
+            proc = subprocess.Popen(
+                argv,
+                stdin=subprocess.PIPE,
+                stdout=subprocess.PIPE,
+                text=True,
+                preexec_fn=_pinned(rsp_cpu),
+            )
+            responders.append(proc)
+            assert proc.stdout is not None
+            line = proc.stdout.readline()
+            if not line:
+                raise RuntimeError("a responder did not start")
+            ports += json.loads(line)["ports"]
+        base = load_loop_config(config_for(layout))
+        period = base.period_s / _SPEED
+        job = {
+            "config": str(config_for(layout)),
+            "ports": ports,
+            "speed": _SPEED,
+            "warmup": warmup_s,
+            "duration": duration_s,
+            "telemetry": telemetry,
+            "write_read": "fc23" if layout in ("fc23", "1req") else "off",
+        }
+        floor_job = {
+            "ports": ports,
+            "requests": cycle_requests(layout),
+            "period": period,
+            "warmup": warmup_s,
+            "duration": duration_s,
+        }
+        worker = str(_HERE / "worker.py")
+        gw: list[dict[str, Any]] = []
+        fl: list[dict[str, Any]] = []
+        bl: list[dict[str, Any]] = []
+        for _ in range(blocks):
+            gw.append(
+                _child(
+                    [sys.executable, worker, json.dumps(job | {"zenoh_port": _free_port()})], gw_cpu
+                )
+            )
+            fl.append(
+                _child(
+                    [sys.executable, "-m", "apc_gateway.bench.floor", json.dumps(floor_job)], gw_cpu
+                )
+            )
+            if baseline is not None:
+                env = dict(os.environ, PYTHONPATH=str(baseline))
+                old = job | {
+                    "zenoh_port": _free_port(),
+                    "write_read": "off",
+                    "config": str(_CONFIG),
+                }
+                bl.append(_child([sys.executable, worker, json.dumps(old)], gw_cpu, env))
+    finally:
+        for proc in responders:
+            if proc.stdin is not None:
+                proc.stdin.close()
+        for proc in responders:
+            try:
+                proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+
+    def per_cycle(rs: list[dict[str, Any]]) -> float:
+        return float(np.median([1e6 * r["cpu_s"] / max(r["cycles"], 1) for r in rs]))
+
+    cpu = per_cycle(gw)
+    floor = per_cycle(fl)
+    latency = np.concatenate([r["latency_ms"] for r in gw]) if gw else np.zeros(1)
+    jitter = np.concatenate([r["jitter_ms"] for r in gw]) if gw else np.zeros(1)
+    modes: dict[str, int] = {}
+    for r in gw:
+        for m, n in r["modes"].items():
+            modes[m] = modes.get(m, 0) + n
+    cycles = sum(r["cycles"] for r in gw)
+    return GatewayRun(
+        loops=count,
+        period_ms=1e3 * period,
+        layout=layout,
+        requests_per_cycle=sum(r["requests"] for r in gw) / max(cycles, 1),
+        cpu_us_per_cycle=cpu,
+        floor_cpu_us_per_cycle=floor,
+        ratio=cpu / floor,
+        loops_per_core=1e6 * period / cpu,
+        baseline_cpu_us_per_cycle=per_cycle(bl) if bl else None,
+        missed_cycles=sum(r["missed"] for r in gw),
+        latency_p50_ms=float(np.percentile(latency, 50)),
+        latency_p99_ms=float(np.percentile(latency, 99)),
+        jitter_p50_ms=float(np.percentile(jitter, 50)),
+        jitter_p99_ms=float(np.percentile(jitter, 99)),
+        cpu_share=float(np.median([r["cpu_s"] / r["wall_s"] for r in gw])),
+        cycles=cycles,
+        blocks=blocks,
+        modes=modes,
+    )
+
+
 def run_gateway_bench(
-    counts: tuple[int, ...] = (1, 10, 100), duration_s: float = 15.0, telemetry: bool = True
+    counts: Sequence[int] = (1, 10, 100),
+    duration_s: float = 10.0,
+    telemetry: bool = True,
+    *,
+    layout: str = "3req",
+    warmup_s: float = 3.0,
+    blocks: int = 3,
+    baseline: Path | None = None,
 ) -> list[GatewayRun]:
-    """Run the benchmark for each loop count (a fresh emulator host per count)."""
-    return [asyncio.run(_one_run(n, duration_s, telemetry, _free_port())) for n in counts]
+    """Run the benchmark for each loop count (fresh responders per count).
+
+    Parameters
+    ----------
+    counts : sequence of int
+        Loop counts.
+    duration_s, warmup_s : float
+        Measured and settling wall time of each block (s).
+    telemetry : bool
+        One Zenoh session for the gateway's loops (no subscriber).
+    layout : {"3req", "fc23", "1req"}
+        The register map and request mix (see :func:`cycle_requests`).
+    blocks : int
+        Interleaved gateway/floor(/baseline) blocks per count.
+    baseline : Path, optional
+        A checkout whose ``apc_gateway`` runs as the "before" gateway (3 requests).
+    """
+    if layout not in ("3req", "fc23", "1req"):
+        raise ValueError(f"layout must be 3req, fc23 or 1req, got {layout!r}")
+    return [
+        _one_count(
+            n,
+            layout=layout,
+            duration_s=duration_s,
+            warmup_s=warmup_s,
+            blocks=blocks,
+            telemetry=telemetry,
+            baseline=baseline,
+        )
+        for n in counts
+    ]

@@ -1,7 +1,7 @@
 """Loop files shipped inside the package, for commands that must work from a wheel.
 
 ``apc-gateway demo`` and ``apc-gateway bench gateway`` run the shipped quadruple-tank loop
-file; a wheel or site-packages install has no ``configs/`` directory, so the package
+files; a wheel or site-packages install has no ``configs/`` directory, so the package
 carries a copy. ``configs/`` stays the operator-facing set of examples;
 ``tests/test_packaged_configs.py`` keeps every copy here byte-identical to its original
 there.
@@ -12,10 +12,13 @@ from __future__ import annotations
 from importlib.resources import files
 from pathlib import Path
 
-__all__ = ["QUADTANK_MODBUS", "packaged_loop_file"]
+__all__ = ["QUADTANK_MODBUS", "QUADTANK_MODBUS_1REQ", "packaged_loop_file"]
 
 QUADTANK_MODBUS = "quadtank-modbus.toml"
 """The quadruple tank over Modbus TCP (a copy of ``configs/quadtank-modbus.toml``)."""
+
+QUADTANK_MODBUS_1REQ = "quadtank-modbus-1req.toml"
+"""The same loop in one function 23 request per cycle (``bench gateway --layout 1req``)."""
 
 
 def packaged_loop_file(name: str = QUADTANK_MODBUS) -> Path:

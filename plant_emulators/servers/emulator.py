@@ -40,6 +40,9 @@ class PlantEmulator:
         Modbus TCP ``(host, port)``; port 0 picks a free port.
     device_id : int, optional
         Modbus unit id, 1-247.
+    holding_mirror : bool, optional
+        Modbus: also serve the measurements and applied commands in holding registers
+        (one request per cycle with function 23; see ``ModbusPlantServer``).
     opcua : str, optional
         OPC UA endpoint ``opc.tcp://HOST:PORT/PATH``; port 0 picks a free port.
     opcua_security : OpcUaSecurity, optional
@@ -54,6 +57,7 @@ class PlantEmulator:
         *,
         modbus: tuple[str, int] | None = None,
         device_id: int = 1,
+        holding_mirror: bool = False,
         opcua: str | None = None,
         opcua_security: OpcUaSecurity | None = None,
         control: tuple[str, int] | None = None,
@@ -63,7 +67,9 @@ class PlantEmulator:
         self.opcua: OpcUaPlantServer | None = None
         self.control: ControlServer | None = None
         if modbus is not None:
-            self.modbus = ModbusPlantServer(runner, modbus[0], modbus[1], device_id=device_id)
+            self.modbus = ModbusPlantServer(
+                runner, modbus[0], modbus[1], device_id=device_id, holding_mirror=holding_mirror
+            )
         if opcua is not None:
             from .opcua_server import OpcUaPlantServer  # asyncua is slow to import
 

@@ -34,6 +34,15 @@ inconsistent frame) gets ILLEGAL_DATA_VALUE (03) with its own function code. (On
 is left to pymodbus: a request whose function code is above 0x80 and that has no data
 byte is answered ``0x80 01`` with a warning.)
 
+Holding mirror (``holding_mirror=True``, ``plant-emulator --holding-mirror``): the
+measurements and then the applied commands are also served, read-only, as float32 in the
+holding registers from the first even address after the holding signals (quadtank:
+112-119 = y1, y2, v1_applied, v2_applied; drone: 120-135), with one read-only padding
+register (0) between, so that the whole loop is one contiguous holding block a
+Read/Write Multiple Registers request (function 23) writes and reads in one request
+(``configs/quadtank-modbus-1req.toml``, ``docs/performance.md``). Writes covering them get
+ILLEGAL_DATA_ADDRESS.
+
 Communication faults: ``exception:CODE`` and ``delay:MS`` act in the hook; ``silence``
 drops the decoded request in the server's ``trace_pdu`` hook so that no reply is sent
 while the TCP connection stays open; ``drop`` closes every client connection.
@@ -56,7 +65,7 @@ from pymodbus.simulator import DataType as SimType
 from pymodbus.simulator import SimData, SimDevice
 
 from .plant_runner import PlantRunner
-from .signal_map import WORD_ORDER, DataType, Signal, SignalError, Table
+from .signal_map import WORD_ORDER, DataType, Role, Signal, SignalError, Table
 
 __all__ = ["ModbusPlantServer", "decode_signal", "encode_signal"]
 
@@ -208,9 +217,20 @@ class ModbusPlantServer:
         TCP port; 0 picks a free one (see `address`).
     device_id : int, optional
         Unit id the plant answers to, 1-247.
+    holding_mirror : bool, optional
+        Also serve the measurements and applied commands in holding registers (see the
+        module notes).
     """
 
-    def __init__(self, runner: PlantRunner, host: str, port: int, *, device_id: int = 1) -> None:
+    def __init__(
+        self,
+        runner: PlantRunner,
+        host: str,
+        port: int,
+        *,
+        device_id: int = 1,
+        holding_mirror: bool = False,
+    ) -> None:
         if not isinstance(device_id, int) or not 1 <= device_id <= 247:
             raise ValueError(f"device_id must be an integer in 1..247, got {device_id!r}")
         self.runner = runner
@@ -219,6 +239,16 @@ class ModbusPlantServer:
         self.device_id = device_id
         sm = runner.signal_map
         self._tables = {t: sm.by_table(t) for t in Table}
+        self.mirror: list[tuple[int, Signal]] = []
+        """``(holding address, signal)`` of each mirrored value (empty: no mirror)."""
+        self._pad: int | None = None
+        if holding_mirror:
+            end = max(s.end for s in self._tables[Table.HOLDING_REGISTER])
+            base = end + (end % 2)
+            self._pad = end if base > end else None
+            names = [s for s in sm if s.role in (Role.MEASUREMENT, Role.APPLIED_COMMAND)]
+            names.sort(key=lambda s: (s.role is Role.APPLIED_COMMAND, s.address))
+            self.mirror = [(base + 2 * k, sig) for k, sig in enumerate(names)]
         self._silence_logged = False
         self._server: ModbusTcpServer | None = None
         self.refused_functions = 0
@@ -240,13 +270,18 @@ class ModbusPlantServer:
         def bits(count: int) -> list[SimData]:
             return [SimData(0, count=count, values=False, datatype=SimType.BITS)]
 
+        holding = regs(Table.HOLDING_REGISTER)
+        if self._pad is not None:
+            holding.append(SimData(self._pad, values=0, datatype=SimType.UINT16, readonly=True))
+        for address, _ in self.mirror:
+            holding.append(SimData(address, values=0.0, datatype=SimType.FLOAT32, readonly=True))
         n_coils = max((s.end for s in self._tables[Table.COIL]), default=1)
         plant = SimDevice(
             self.device_id,
             simdata=(
                 bits(n_coils),
                 bits(16),  # discrete inputs: the status word, bit by bit
-                regs(Table.HOLDING_REGISTER),
+                holding,
                 regs(Table.INPUT_REGISTER),
             ),
             action=self._action,
@@ -303,6 +338,11 @@ class ModbusPlantServer:
         for sig in self._tables[table]:
             i = sig.address - start
             registers[i : i + sig.registers] = encode_signal(sig, runner.read(sig.name))
+        if table is Table.HOLDING_REGISTER:
+            for address, sig in self.mirror:
+                i = address - start
+                if 0 <= i < len(registers):
+                    registers[i : i + 2] = encode_signal(sig, runner.read(sig.name))
 
     def _write(self, table: Table, address: int, values: list[Any]) -> ExcCodes | None:
         end = address + len(values)

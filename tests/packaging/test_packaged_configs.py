@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 
 import apc_gateway
-from apc_gateway.configs_data import QUADTANK_MODBUS, packaged_loop_file
+from apc_gateway.configs_data import QUADTANK_MODBUS, QUADTANK_MODBUS_1REQ, packaged_loop_file
 from apc_gateway.demo import shipped_config
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -16,7 +16,7 @@ PACKAGED = Path(apc_gateway.__file__).parent / "configs_data"
 
 def test_every_packaged_loop_file_is_byte_identical_to_its_original_in_configs():
     copies = sorted(PACKAGED.glob("*.toml"))
-    assert [p.name for p in copies] == [QUADTANK_MODBUS]
+    assert [p.name for p in copies] == sorted([QUADTANK_MODBUS, QUADTANK_MODBUS_1REQ])
     for copy in copies:
         original = ROOT / "configs" / copy.name
         assert copy.read_bytes() == original.read_bytes(), (

@@ -31,7 +31,7 @@ MBAP = struct.Struct(">HHHB")
 _MAX_MBAP_LENGTH = 254  # unit id + a PDU of at most 253 bytes
 
 
-def screen_reply(data: bytes, expected: Expected | None) -> str | None:
+def screen_reply(data: bytes | memoryview, expected: Expected | None) -> str | None:
     """Why ``data`` (the receive buffer) cannot be the reply to ``expected``, or None.
 
     None also for a reply that is still incomplete but plausible so far.
@@ -83,7 +83,7 @@ def screen_reply(data: bytes, expected: Expected | None) -> str | None:
     return None
 
 
-def reply_length(data: bytes | bytearray) -> int:
+def reply_length(data: bytes | bytearray | memoryview) -> int:
     """Bytes of the whole frame that starts ``data`` (0 while its header is incomplete)."""
     if len(data) < 6:
         return 0

@@ -1,6 +1,8 @@
 """One Modbus TCP connection: one outstanding transaction, one timer per request.
 
-:class:`Connection` is an :class:`asyncio.Protocol`. :meth:`Connection.request` writes a
+:class:`Connection` is an :class:`asyncio.BufferedProtocol` (the socket is read into one
+preallocated buffer: a plain ``Protocol`` makes asyncio allocate 256 KiB per ``recv``,
+which the allocator maps and unmaps every time). :meth:`Connection.request` writes a
 framed request and returns a future of its reply frame; a single timer handle
 (``loop.call_at``) bounds it. No task, no ``wait_for``, no log call per request: the
 future is resolved from ``data_received`` (the reply, checked by
@@ -48,7 +50,10 @@ class ProtocolViolationError(TransportError):
     """Bytes that cannot be the reply of the request in flight."""
 
 
-class Connection(asyncio.Protocol):
+_BUFFER = 1024  # a Modbus TCP frame is at most 260 bytes; more is a violation anyway
+
+
+class Connection(asyncio.BufferedProtocol):
     """The protocol object of one TCP connection to a Modbus server.
 
     Parameters
@@ -68,7 +73,9 @@ class Connection(asyncio.Protocol):
     def __init__(self, loop: asyncio.AbstractEventLoop) -> None:
         self._loop = loop
         self._transport: asyncio.Transport | None = None
-        self._buffer = bytearray()
+        self._buffer = bytearray(_BUFFER)
+        self._view = memoryview(self._buffer)
+        self._filled = 0
         self._expected: Expected | None = None
         self._waiter: asyncio.Future[bytes] | None = None
         self._timer: asyncio.TimerHandle | None = None
@@ -93,21 +100,29 @@ class Connection(asyncio.Protocol):
         self._fail(LinkLostError(self.lost))
         self._transport = None
 
-    def data_received(self, data: bytes) -> None:
-        """asyncio: bytes from the server: the reply in flight, or a violation."""
+    def get_buffer(self, sizehint: int) -> memoryview:
+        """asyncio: where the next bytes from the socket go."""
+        if self._filled >= _BUFFER:  # cannot be one reply: the check below refuses it
+            self._filled = 0
+        return self._view[self._filled :]
+
+    def buffer_updated(self, nbytes: int) -> None:
+        """asyncio: ``nbytes`` arrived: the reply in flight, or a violation."""
         if self.lost:
             return  # a discarded connection: nothing of it may be taken
-        buf = self._buffer
-        buf += data
-        problem = screen_reply(buf, self._expected)
+        self._filled += nbytes
+        data = self._view[: self._filled]
+        problem = screen_reply(data, self._expected)
+        if problem is None and self._filled >= _BUFFER:
+            problem = f"{self._filled} bytes without a complete reply"
         if problem is not None:
             self.violation = problem
             self.abort(problem)
             return
-        size = reply_length(buf)
-        if size and len(buf) >= size:  # == size: screen_reply refuses anything beyond
-            reply = bytes(buf)
-            buf.clear()
+        size = reply_length(data)
+        if size and self._filled >= size:  # == size: screen_reply refuses anything beyond
+            reply = bytes(data)
+            self._filled = 0
             self._expected = None
             waiter, self._waiter = self._waiter, None
             self._cancel_timer()
@@ -146,7 +161,7 @@ class Connection(asyncio.Protocol):
         if self._waiter is not None:  # the adapter serialises requests: a defect
             fut.set_exception(ProtocolViolationError("a request is already in flight"))
             return fut
-        self._buffer.clear()
+        self._filled = 0
         self._expected = expected
         self._waiter = fut
         self._timer = self._loop.call_at(deadline, self._expire)
