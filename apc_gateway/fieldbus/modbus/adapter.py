@@ -14,6 +14,7 @@ import math
 import time
 from collections import deque
 from collections.abc import Callable, Mapping, Sequence
+from typing import Any
 
 from ..base import (
     FieldbusError,
@@ -27,7 +28,7 @@ from ..base import (
     cancel_requested,
 )
 from . import lib
-from .codec import decode_block, encode_command
+from .codec import BlockDecoder, encode_command
 from .framing import MBAP, Expected
 from .plan import (
     Block,
@@ -124,6 +125,9 @@ class ModbusAdapter:
         check_no_overlap(tuple(writes))
         self._blocks = plan_blocks(self._reads, settings.max_block, settings.max_gap)
         self._payloads: dict[int, bytes] = {}  # id(block) -> encoded read request
+        self._decoders: dict[int, BlockDecoder] = {}  # id(block) -> its value decoder
+        # command names in call order -> the write groups' (table, start, names)
+        self._write_layouts: dict[tuple[str, ...], list[tuple[Any, int, tuple[str, ...]]]] = {}
         self.stats = ModbusStats()
         self._where = f"{settings.host}:{settings.port} (unit {settings.device_id})"
         self._unit = settings.device_id
@@ -283,11 +287,10 @@ class ModbusAdapter:
             requests = 0
             finished = started
             queue = deque(self._blocks)
-            wo = self._settings.word_order
             while queue:
                 block = queue.popleft()
                 if cache is not None and block is self._wr_block:
-                    values.update(decode_block(block, cache.registers, wo))
+                    values.update(self._decoder(block).decode(cache.registers))
                     self.stats.blocks_from_write_read += 1
                     started = min(started, cache.time)
                     continue
@@ -318,7 +321,7 @@ class ModbusAdapter:
                     self._drop(reason)
                     raise FieldbusError(f"Modbus {self._where}: {reason}")
                 self._block_ok(block)
-                values.update(decode_block(block, data, wo))
+                values.update(self._decoder(block).decode(data))
             if requests == 0 and cache is not None:
                 finished = cache.time  # every value came from the function 23 reply
             self._link.recovered()
@@ -332,11 +335,19 @@ class ModbusAdapter:
             self._payloads[id(block)] = payload
         return payload
 
+    def _decoder(self, block: Block) -> BlockDecoder:
+        decoder = self._decoders.get(id(block))
+        if decoder is None:
+            decoder = BlockDecoder(block, self._settings.word_order)
+            self._decoders[id(block)] = decoder
+        return decoder
+
     def _split(self, block: Block) -> list[Block]:
         subs = split_at_gaps(block)
         i = self._blocks.index(block)
         self._blocks[i : i + 1] = subs
         self._payloads.pop(id(block), None)
+        self._decoders.pop(id(block), None)
         self._wr_block = self._write_read_block()
         _log.warning(
             "Modbus %s: read %s refused with %s: the device has holes in its map; "
@@ -383,16 +394,32 @@ class ModbusAdapter:
             raise ModbusWriteRefusedError(refusals)
 
     def _plan_writes(self, commands: Mapping[str, float]) -> list[WriteGroup]:
-        encoded = []
+        """Validate and encode every command, then group them (the layout is cached)."""
+        encoded: dict[str, tuple[Any, ...]] = {}
         wo = self._settings.word_order
         for name, value in commands.items():
             point = self._writes.get(name)
             if point is None:
                 raise InvalidCommandError(name, "not a write signal of this adapter")
-            encoded.append((point, encode_command(point, value, wo)))
-        max_regs = min(MAX_WRITE_REGISTERS, self._settings.max_block)
-        max_bits = min(MAX_WRITE_BITS, 16 * self._settings.max_block)
-        return group_writes(encoded, max_regs, max_bits)
+            encoded[name] = encode_command(point, value, wo)
+        key = tuple(encoded)
+        layout = self._write_layouts.get(key)
+        if layout is None:
+            max_regs = min(MAX_WRITE_REGISTERS, self._settings.max_block)
+            max_bits = min(MAX_WRITE_BITS, 16 * self._settings.max_block)
+            groups = group_writes(
+                [(self._writes[n], p) for n, p in encoded.items()], max_regs, max_bits
+            )
+            layout = [(g.table, g.start, g.names) for g in groups]
+            if len(self._write_layouts) < 64:
+                self._write_layouts[key] = layout
+        out = []
+        for table, start, names in layout:
+            payload: tuple[Any, ...] = ()
+            for n in names:
+                payload += encoded[n]
+            out.append(WriteGroup(table, start, payload, names))
+        return out
 
     def _carrier(self, groups: list[WriteGroup]) -> WriteGroup | None:
         """The holding group a function 23 request carries (the largest), or None."""

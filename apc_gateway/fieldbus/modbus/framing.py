@@ -10,20 +10,27 @@ nothing is asked. A reply that fails is a protocol error at once, not a timeout 
 from __future__ import annotations
 
 import struct
-from dataclasses import dataclass
 
 __all__ = ["MBAP", "Expected", "reply_length", "screen_reply"]
 
 
-@dataclass(frozen=True)
 class Expected:
-    """The request in flight, as the reply must match it."""
+    """The request in flight, as the reply must match it (a plain slotted record)."""
 
-    tid: int
-    unit: int
-    fc: int
-    address: int
-    count: int  # values read (function 23: registers read), or written (15, 16)
+    __slots__ = ("address", "count", "fc", "tid", "unit")
+
+    def __init__(self, tid: int, unit: int, fc: int, address: int, count: int) -> None:
+        self.tid = tid
+        self.unit = unit
+        self.fc = fc
+        self.address = address
+        self.count = count  # values read (function 23: registers read), or written (15, 16)
+
+    def __repr__(self) -> str:
+        return (
+            f"Expected(tid={self.tid}, unit={self.unit}, fc={self.fc}, "
+            f"address={self.address}, count={self.count})"
+        )
 
 
 MBAP = struct.Struct(">HHHB")
