@@ -367,7 +367,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
 
 def _cmd_check(args: argparse.Namespace) -> int:
     from apc_gateway.config import ConfigError, load_loop_config
-    from apc_gateway.config.checks import conflicts, errors_for
+    from apc_gateway.config.checks import conflicts, errors_for, notes_for
     from apc_gateway.config.loader import cut
 
     bad = False
@@ -396,6 +396,8 @@ def _cmd_check(args: argparse.Namespace) -> int:
             f"{path}: ok (loop {cfg.name!r}, {len(cfg.outputs)} outputs, {len(cfg.inputs)} "
             f"inputs, {cfg.plant.protocol}, period {cfg.period_s:g} s)"
         )
+        for line in notes_for(cfg, path=path):
+            print(line)
         for line in _warnings(cfg, Path(path), 1.0, files=True):
             print(line, file=sys.stderr)
     for line in conflicts(loaded):

@@ -1156,3 +1156,22 @@ def test_commands_beyond_loopback_need_a_zenoh_file_with_access_control(
     else:
         assert code == 0
         assert err == ""
+
+
+def test_check_says_what_fc23_does_and_the_one_request_layout_costs() -> None:
+    from apc_gateway.config.checks import notes_for
+
+    root = Path(__file__).resolve().parents[1] / "configs"
+    one = load_loop_config(root / "quadtank-modbus-1req.toml")
+    assert warnings_for(one) == []
+    notes = notes_for(one, path="x.toml")
+    assert len(notes) == 2
+    assert notes[0].startswith("x.toml: note: plant.write_read: 'fc23': ")
+    assert "an HMI change is seen one period later" in notes[0]
+    assert "ILLEGAL_FUNCTION" in notes[0]
+    assert "y1, y2, v1 applied, v2 applied" in notes[1] and "one period old" in notes[1]
+    three = load_loop_config(root / "quadtank-modbus.toml")
+    assert notes_for(three) == []
+    fc23 = three.model_copy(update={"plant": three.plant.model_copy(update={"write_read": "fc23"})})
+    assert len(notes_for(fc23)) == 1  # measurements in input registers: no dead time
+    assert warnings_for(fc23) == []

@@ -25,7 +25,7 @@ from .invariants import _an, exposed_endpoints, parameter_count, prior_analysis
 from .models import LoopConfig, Register
 from .placement import conflicts, errors_for
 
-__all__ = ["conflicts", "errors_for", "warnings_for"]  # the last two from .placement
+__all__ = ["conflicts", "errors_for", "notes_for", "warnings_for"]  # 2 from .placement
 
 _MIN_STEPS = 100  # an integer register should resolve a range in at least this many steps
 _INTEGER_TYPES = ("int16", "uint16", "int32", "uint32")
@@ -337,6 +337,64 @@ def _persistence(cfg: LoopConfig) -> list[str]:
     return []
 
 
+def _holding_reads(cfg: LoopConfig) -> list[tuple[str, Register]]:
+    """The loop's reads in holding registers: (name, register)."""
+    regs: list[tuple[str, Register | None]] = []
+    for o in cfg.outputs:
+        regs += [(o.name, o.modbus), (f"{o.name} setpoint", o.setpoint_modbus)]
+    for i in cfg.inputs:
+        regs += [(i.name, i.modbus), (f"{i.name} applied", i.applied_modbus)]
+    regs.append(("mode", cfg.mode.modbus))
+    if cfg.ack is not None:
+        regs.append(("ack", cfg.ack.modbus))
+    return [(n, r) for n, r in regs if r is not None and r.table == "holding"]
+
+
+def _write_read(cfg: LoopConfig) -> tuple[list[str], list[str]]:
+    """(warnings, notes) of ``plant.write_read``."""
+    p = cfg.plant
+    if p.protocol != "modbus" or p.write_read != "fc23":  # type: ignore[union-attr]
+        return [], []
+    holding = _holding_reads(cfg)
+    if not holding:
+        return [
+            "plant.write_read: 'fc23' but the loop reads no holding register: there is "
+            "nothing to read in the write's request (separate requests are sent)"
+        ], []
+    notes = [
+        "plant.write_read: 'fc23': each cycle's holding-register write goes out as one "
+        "Read/Write Multiple Registers request (function 23) that also reads the holding "
+        "block; the next cycle takes that block from it instead of reading it again (one "
+        "request less per cycle). Its values (setpoints, mode requests, acknowledgements) "
+        "are then those right after the previous cycle's write: an HMI change is seen one "
+        "period later. A PLC without function 23 answers ILLEGAL_FUNCTION and gets "
+        "separate requests from then on (logged once)"
+    ]
+    measured = [
+        n for n, r in holding if n in {o.name for o in cfg.outputs} or n.endswith(" applied")
+    ]
+    if measured:
+        notes.append(
+            f"plant.write_read: the measurements {', '.join(measured)} are holding registers "
+            "read by function 23 right after the previous cycle's write: one request per "
+            "cycle, but the controller sees values one period old (a period of dead time; "
+            "see docs/performance.md)"
+        )
+    return [], notes
+
+
+def notes_for(cfg: LoopConfig, *, path: str | Path | None = None) -> list[str]:
+    """What some settings do, for ``apc-gateway check`` (not risks: no warning).
+
+    Returns
+    -------
+    list of str
+        ``"[path: ]note: key.path: what"`` lines.
+    """
+    prefix = f"{path}: " if path is not None else ""
+    return [f"{prefix}note: {line}" for line in _write_read(cfg)[1]]
+
+
 def warnings_for(
     cfg: LoopConfig, *, path: str | Path | None = None, speed: float = 1.0
 ) -> list[str]:
@@ -360,5 +418,6 @@ def warnings_for(
     lines = (
         _timing(cfg, speed) + _signals(cfg) + _controller(cfg) + _network(cfg) + _persistence(cfg)
     )
+    lines += _write_read(cfg)[0]
     prefix = f"{path}: " if path is not None else ""
     return [f"{prefix}warning: {line}" for line in lines]

@@ -19,8 +19,10 @@ connection          reset in the middle of a frame, accept and never answer, clo
 ==================  ===================================================================
 
 Faults target the reads of the measurement block (function 4 covering ``y1``) unless
-``Fault.target`` says ``"write"`` or ``"all"``. Every write is recorded with the plant time
-and whether the measurement the gateway received last was faulted.
+``Fault.target`` says ``"write"`` (functions 5, 6, 15, 16 and 23, Read/Write Multiple
+Registers: its write first, then its read, as the standard orders) or ``"all"``. Every
+write is recorded with the plant time and whether the measurement the gateway received
+last was faulted.
 """
 
 from __future__ import annotations
@@ -267,7 +269,7 @@ class HostilePLC:
         if fc == 4 and len(pdu) >= 5:
             address, count = struct.unpack(">HH", pdu[1:5])
             is_measurement = address <= self._y < address + count
-        is_write = fc in (5, 6, 15, 16)
+        is_write = fc in (5, 6, 15, 16, 23)
         fault = self.fault
         targeted = fault is not None and (
             fault.target == "all"
@@ -356,6 +358,10 @@ class HostilePLC:
                 address, count, _ = struct.unpack(">HHB", pdu[1:6])
                 regs = list(struct.unpack(f">{count}H", pdu[6 : 6 + 2 * count]))
                 self._write_registers(address, regs, apply=False)
+            if fc == 23 and len(pdu) >= 10:
+                _, _, address, count, _ = struct.unpack(">HHHHB", pdu[1:10])
+                regs = list(struct.unpack(f">{count}H", pdu[10 : 10 + 2 * count]))
+                self._write_registers(address, regs, apply=False)
             return bytes([fc | 0x80, int(fault.arg)])
         try:
             if fc in (3, 4) and len(pdu) == 5:
@@ -378,6 +384,16 @@ class HostilePLC:
                 regs = list(struct.unpack(f">{count}H", pdu[6 : 6 + 2 * count]))
                 code = self._write_registers(address, regs)
                 return bytes([fc | 0x80, code]) if code else pdu[:5]
+            if fc == 23 and len(pdu) >= 10:  # the write first, then the read (the standard)
+                r_address, r_count, address, count, _ = struct.unpack(">HHHHB", pdu[1:10])
+                regs = list(struct.unpack(f">{count}H", pdu[10 : 10 + 2 * count]))
+                code = self._write_registers(address, regs)
+                if code:
+                    return bytes([fc | 0x80, code])
+                out = self._read_registers(Table.HOLDING_REGISTER, r_address, r_count, fault)
+                if out is None:
+                    return bytes([fc | 0x80, 2])
+                return bytes([fc, 2 * r_count]) + struct.pack(f">{r_count}H", *out)
             if fc == 6 and len(pdu) == 5:
                 address, value = struct.unpack(">HH", pdu[1:5])
                 code = self._write_registers(address, [value])
