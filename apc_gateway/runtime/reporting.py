@@ -53,6 +53,11 @@ def telemetry_record(loop: ControlLoop, have_reading: bool) -> CycleRecord:
         resets=int(diag.resets) if diag else 0,
         latency_ms=max(0.0, float(st.latency_ms)),
         overruns=int(st.overruns),
+        noise_std=(
+            {k: _num(v) for k, v in zip(outputs, ctrl.noise_std, strict=True)}
+            if ctrl is not None
+            else {}
+        ),
     )
 
 
@@ -74,6 +79,9 @@ def snapshot(loop: ControlLoop) -> dict[str, Any]:
         "last_error": st.last_error,
         "faults": {k: v[0] for k, v in loop.faults.active.items()},
         "latched": dict(st.latched),
+        "setpoints_requested": loop.setpoints.as_dict(),
+        "limits": loop.limits.as_dict(),
+        "clamped": dict(zip(loop.plan.outputs, loop.limits.clamped.tolist(), strict=True)),
         "prediction_band": dict(
             zip(loop.plan.outputs, loop.measurements.band.scale.tolist(), strict=True)
         ),
