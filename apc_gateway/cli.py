@@ -6,6 +6,7 @@
 ``apc-gateway schema``            JSON Schema of the loop file format
 ``apc-gateway demo``              the quadruple tank, emulated, under MIMO-APC control
 ``apc-gateway tail``              live table of the loops' Zenoh telemetry
+``apc-gateway router``            the Zenoh router of a fleet of gateways
 ``apc-gateway simulate``          offline closed loop against in-process plant models
 ``apc-gateway bench controller``  time one adaptive MIMO-APC step (and a reference MPC)
 ``apc-gateway bench gateway``     gateway CPU per cycle beside the raw-client floor
@@ -138,6 +139,27 @@ def _build_parser() -> argparse.ArgumentParser:
     )
     tail.add_argument("--count", type=_positive_int, help="stop after this many records")
     tail.add_argument("--duration", type=_positive_float, help="stop after this many seconds")
+
+    router = sub.add_parser(
+        "router", help="a Zenoh router the gateways and the consoles connect to (the fleet)"
+    )
+    router.add_argument(
+        "--listen",
+        action="append",
+        metavar="ENDPOINT",
+        help="endpoint to listen on (default tcp/0.0.0.0:7447, or the config file's; repeatable)",
+    )
+    router.add_argument(
+        "--connect", action="append", metavar="ENDPOINT", help="another router (repeatable)"
+    )
+    router.add_argument(
+        "--config",
+        metavar="FILE",
+        help="a Zenoh JSON5 file: TLS, mTLS, access control (deploy/zenoh/router-tls-acl.json5)",
+    )
+    router.add_argument(
+        "--multicast-scouting", action="store_true", help="announce the router by UDP multicast"
+    )
 
     sim = sub.add_parser(
         "simulate",
@@ -566,6 +588,35 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     return run_demo(speed=args.speed, out_dir=args.out, plot_png=not args.no_plot)
 
 
+def _cmd_router(args: argparse.Namespace) -> int:
+    import signal
+    import threading
+
+    from apc_gateway.telemetry.router import RouterSettings, run_router
+    from apc_gateway.telemetry.zenoh_sink import TelemetryError
+
+    listen = tuple(args.listen) if args.listen else None
+    try:
+        settings = RouterSettings(
+            listen=listen if listen or args.config else ("tcp/0.0.0.0:7447",),
+            connect=tuple(args.connect or ()),
+            config_file=args.config,
+            multicast_scouting=args.multicast_scouting,
+        )
+    except ValueError as exc:
+        print(f"apc-gateway router: {exc}", file=sys.stderr)
+        return 2
+    stop = threading.Event()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: stop.set())
+    try:
+        run_router(settings, stop)
+    except TelemetryError as exc:
+        print(f"apc-gateway router: {exc}", file=sys.stderr)
+        return 1
+    return 0
+
+
 def _cmd_tail(args: argparse.Namespace) -> int:
     import asyncio
 
@@ -734,6 +785,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         "certs": _cmd_certs,
         "demo": _cmd_demo,
         "tail": _cmd_tail,
+        "router": _cmd_router,
         "simulate": _cmd_simulate,
     }
     if args.command in commands:

@@ -119,6 +119,7 @@ __all__ = [
     "ZenohListener",
     "ZenohSettings",
     "ZenohSink",
+    "load_config_file",
 ]
 
 logger = logging.getLogger(__name__)
@@ -322,6 +323,10 @@ def _load_config_file(path: str) -> zenoh.Config:
         if isinstance(value, str) and value and not Path(value).expanduser().is_absolute():
             config.insert_json5(key, json.dumps(str(base / value)))
     return config
+
+
+load_config_file = _load_config_file
+"""Load a Zenoh config file, resolving its relative paths (shared with the router)."""
 
 
 def _open_session(settings: ZenohSettings) -> zenoh.Session:
