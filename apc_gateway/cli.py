@@ -244,6 +244,23 @@ def _build_parser() -> argparse.ArgumentParser:
         help="also run the gateway of another checkout (its apc_gateway on PYTHONPATH)",
     )
     gw.add_argument("--no-telemetry", action="store_true", help="no Zenoh session")
+    fleet = bsub.add_parser(
+        "fleet", help="G gateways of L loops behind one router, in network namespaces (root)"
+    )
+    fleet.add_argument("--gateways", type=_positive_int, default=10, help="gateway processes")
+    fleet.add_argument("--loops", type=_positive_int, default=10, help="loops per gateway")
+    fleet.add_argument("--duration", type=_positive_float, default=30.0, help="measured s")
+    fleet.add_argument(
+        "--outage", type=_positive_float, default=3.0, help="s the router stays killed"
+    )
+    fleet.add_argument(
+        "--delay-ms", type=float, default=0.0, help="netem delay on the router's link, each way"
+    )
+    fleet.add_argument(
+        "--loss-pct", type=float, default=0.0, help="netem loss on the router's link, each way"
+    )
+    fleet.add_argument("--layout", choices=("3req", "fc23"), default="fc23")
+    fleet.add_argument("--json", action="store_true", help="print one JSON object")
     gw.add_argument("--json", action="store_true", help="print one JSON object")
     return parser
 
@@ -759,6 +776,37 @@ def _cmd_bench_gateway(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_bench_fleet(args: argparse.Namespace) -> int:
+    from apc_gateway.bench.fleet import run_fleet_bench
+
+    try:
+        result = run_fleet_bench(
+            args.gateways,
+            args.loops,
+            duration_s=args.duration,
+            outage_s=args.outage,
+            delay_ms=args.delay_ms,
+            loss_pct=args.loss_pct,
+            layout=args.layout,
+        )
+    except KeyboardInterrupt:
+        print("apc-gateway bench fleet: interrupted (namespaces removed)", file=sys.stderr)
+        return 130
+    if "skipped" in result:
+        print(f"apc-gateway bench fleet: skipped: {result['skipped']}", file=sys.stderr)
+        if args.json:
+            print(json.dumps(result))
+        return 0
+    if args.json:
+        print(json.dumps(result))
+        return 0
+    width = max(len(k) for k in result)
+    for key, value in result.items():
+        shown = f"{value:.2f}" if isinstance(value, float) else str(value)
+        print(f"{key:<{width}}  {shown}")
+    return 0
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the command line; return the exit code."""
     parser = _build_parser()
@@ -796,6 +844,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         return _cmd_bench_gateway(args)
     if args.command == "bench" and args.bench == "quality":
         return _cmd_bench_quality(args)
+    if args.command == "bench" and args.bench == "fleet":
+        return _cmd_bench_fleet(args)
     print(f"apc-gateway: unknown command {args.command!r}", file=sys.stderr)
     return 2
 

@@ -1,8 +1,9 @@
 """A cheap Modbus TCP responder for the benchmarks: the quadtank map, no pymodbus.
 
-``python -m apc_gateway.bench.responder --count N [--speed X] [--mirror]`` listens on N
-free loopback ports (one plant each), prints one JSON line ``{"ports": [...]}`` when they
-all listen, and runs until SIGTERM/SIGINT or stdin closes.
+``python -m apc_gateway.bench.responder --count N [--speed X] [--mirror] [--host H]``
+listens on N free ports (of 127.0.0.1 unless ``--host``), one plant each, prints one JSON
+line ``{"ports": [...]}`` when they all listen, and runs until SIGTERM/SIGINT or stdin
+closes.
 
 It answers the register map of the quadruple-tank emulator (``plant-emulator quadtank
 --print-map``: input registers 0-19, holding registers 100-110; with ``--mirror`` the
@@ -59,10 +60,15 @@ class Plant:
         Plant seconds per wall second.
     mirror : bool
         Also serve the measurements in holding registers 112-119.
+    request_auto : float, optional
+        Seconds after the gateway's first write at which the "HMI" writes AUTO (2) into
+        the mode register 100, once.
     """
 
-    def __init__(self, speed: float, mirror: bool) -> None:
+    def __init__(self, speed: float, mirror: bool, request_auto: float | None = None) -> None:
         params = QUADTANK_PARAMETER_SETS["paper"]
+        self.request_auto = request_auto
+        self._written = False
         self.model = QuadTankModel(params)
         self.speed = speed
         self.mirror = mirror
@@ -116,7 +122,13 @@ class Plant:
         if i < 0 or i + len(regs) > top:
             return False
         self.holding[i : i + len(regs)] = regs
+        if not self._written and self.request_auto is not None:
+            asyncio.get_running_loop().call_later(self.request_auto, self._auto)
+        self._written = True
         return True
+
+    def _auto(self) -> None:
+        self.holding[0] = 2  # what an operator does on the HMI: request AUTO
 
 
 class _Server(asyncio.Protocol):
@@ -181,7 +193,9 @@ class _Server(asyncio.Protocol):
         return bytes((fc | 0x80, 1))
 
 
-async def _serve(count: int, speed: float, mirror: bool) -> None:
+async def _serve(
+    count: int, speed: float, mirror: bool, host: str = "127.0.0.1", auto: float | None = None
+) -> None:
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGTERM, signal.SIGINT):
@@ -189,8 +203,8 @@ async def _serve(count: int, speed: float, mirror: bool) -> None:
     servers = []
     ports = []
     for _ in range(count):
-        plant = Plant(speed, mirror)
-        server = await loop.create_server(lambda plant=plant: _Server(plant), "127.0.0.1", 0)
+        plant = Plant(speed, mirror, auto)
+        server = await loop.create_server(lambda plant=plant: _Server(plant), host, 0)
         servers.append(server)
         ports.append(server.sockets[0].getsockname()[1])
     print(json.dumps({"ports": ports}), flush=True)
@@ -213,8 +227,15 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--count", type=int, required=True)
     parser.add_argument("--speed", type=float, default=10.0)
     parser.add_argument("--mirror", action="store_true", help="measurements in holding 112-119")
+    parser.add_argument("--host", default="127.0.0.1", help="address to listen on")
+    parser.add_argument(
+        "--request-auto",
+        type=float,
+        metavar="S",
+        help="write AUTO into the mode register S seconds after the gateway's first write",
+    )
     args = parser.parse_args(argv)
-    asyncio.run(_serve(args.count, args.speed, args.mirror))
+    asyncio.run(_serve(args.count, args.speed, args.mirror, args.host, args.request_auto))
     return 0
 
 
