@@ -152,6 +152,8 @@ class OpcUaAdapter:
             stats=self.stats,
         )
         self._bad_signals: dict[str, str] = {}
+        # per signal: the WriteValue of its node, reused (key "": the session they belong to)
+        self._write_values: dict[str, Any] = {}
 
     # ------------------------------------------------------------------ properties
     @property
@@ -200,8 +202,15 @@ class OpcUaAdapter:
         FieldbusError
             The connection was lost or the answer was incoherent.
         """
-        with self._edge("read"):
+        try:
             return await self._read()
+        except (FieldbusError, InvalidCommandError):
+            raise
+        except BaseException as exc:
+            translated = self._escaped("read", exc)
+            if translated is None:
+                raise
+            raise translated from (None if isinstance(exc, asyncio.CancelledError) else exc)
 
     async def _read(self) -> Reading:
         async with self._lock:
@@ -244,8 +253,15 @@ class OpcUaAdapter:
         """
         if not commands:
             return
-        with self._edge("write"):
+        try:
             await self._write(commands)
+        except (FieldbusError, InvalidCommandError):
+            raise
+        except BaseException as exc:
+            translated = self._escaped("write", exc)
+            if translated is None:
+                raise
+            raise translated from (None if isinstance(exc, asyncio.CancelledError) else exc)
 
     async def _write(self, commands: Mapping[str, float]) -> None:
         checked: dict[str, float] = {}
@@ -262,16 +278,23 @@ class OpcUaAdapter:
         async with self._lock:
             session = await self._conn.ensure()
             items = []
+            cache = self._write_values
+            if cache.get("") is not session:  # a new session: new node ids
+                cache.clear()
+                cache[""] = session
             for name, v in checked.items():
                 variant = encode(name, v, session.write_types[name])
-                items.append(
-                    ua.WriteValue(
+                item = cache.get(name)
+                if item is None:
+                    item = cache[name] = ua.WriteValue(
                         NodeId=session.write_nodes[name],
                         AttributeId=ua.AttributeIds.Value,
                         # no timestamps: many PLCs refuse writes that carry them
                         Value=ua.DataValue(Value=variant, StatusCode=None),
                     )
-                )
+                else:  # serialised under the lock, in this call: reusing it is safe
+                    item.Value.Value = variant
+                items.append(item)
             params = ua.WriteParameters(NodesToWrite=items)
             results = await self._call("write", session, params)
             names = list(checked)
@@ -320,6 +343,25 @@ class OpcUaAdapter:
             _log.info("OPC UA %s: %s Good again", self._where, ", ".join(ended))
 
     # ------------------------------------------------------------------ requests
+    def _escaped(self, what: str, exc: BaseException) -> FieldbusError | None:
+        """The error to raise for an exception that escaped ``what`` (as :meth:`_edge`).
+
+        None for a genuine cancellation (or interpreter exit): raise it again; anything
+        else becomes a :class:`FieldbusError` and the session is given up.
+        """
+        if isinstance(exc, asyncio.CancelledError):
+            if cancel_requested():
+                return None
+            self.stats.stray_cancellations += 1
+            reason = f"{what} failed: stray cancellation inside asyncua ({type(exc).__name__})"
+            self._conn.drop(reason)
+            return FieldbusError(f"OPC UA {self._where}: {reason}")
+        if not isinstance(exc, Exception):
+            return None  # KeyboardInterrupt, SystemExit: not ours to translate
+        reason = f"{what} failed: {exc!r}"
+        self._conn.drop(reason)
+        return FieldbusError(f"OPC UA {self._where}: {reason}")
+
     @contextlib.contextmanager
     def _edge(self, what: str) -> Iterator[None]:
         """Translate whatever escapes ``what`` into the FieldbusError tree.
