@@ -148,6 +148,12 @@ def cycle_requests(layout: str) -> list[dict[str, Any]]:
     return out
 
 
+def _baseline_config(baseline: Path) -> Path:
+    """The tank file of the baseline checkout (its own format), else the packaged one."""
+    own = baseline / "apc_gateway" / "configs_data" / QUADTANK_MODBUS
+    return own if own.is_file() else _CONFIG
+
+
 def _child(
     argv: list[str], cpu: int | None, env: dict[str, str] | None = None, timeout: float = 300
 ) -> dict[str, Any]:
@@ -235,7 +241,7 @@ def _one_count(
                 old = job | {
                     "zenoh_port": _free_port(),
                     "write_read": "off",
-                    "config": str(_CONFIG),
+                    "config": str(_baseline_config(baseline)),
                 }
                 bl.append(_child([sys.executable, worker, json.dumps(old)], gw_cpu, env))
     finally:
