@@ -7,6 +7,11 @@
 ``apc-gateway demo``              the quadruple tank, emulated, under MIMO-APC control
 ``apc-gateway tail``              live table of the loops' Zenoh telemetry
 ``apc-gateway router``            the Zenoh router of a fleet of gateways
+``apc-gateway cmd SITE/LOOP ...``  operator command (mode, setpoint, ack, reset-covariance)
+``apc-gateway status [SITE/LOOP]`` state of loops (mode, setpoints, CV/MV, model health)
+``apc-gateway events [SITE/LOOP]`` recent events the gateways still buffer
+``apc-gateway historian``         record every loop's telemetry and events (SQLite, PostgreSQL)
+``apc-gateway export SITE/LOOP``  a loop's history as a data file (CSV with units)
 ``apc-gateway simulate``          offline closed loop against in-process plant models
 ``apc-gateway bench controller``  time one adaptive MIMO-APC step (and a reference MPC)
 ``apc-gateway bench gateway``     gateway CPU per cycle beside the raw-client floor
@@ -65,8 +70,18 @@ def _positive_float(text: str) -> float:
     return value
 
 
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("apc-gateway")
+    except PackageNotFoundError:  # running from a checkout without an install
+        return "unknown"
+
+
 def _build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="apc-gateway", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--version", action="version", version=f"apc-gateway {_version()}")
     parser.add_argument(
         "--log-level",
         default="INFO",
@@ -86,7 +101,15 @@ def _build_parser() -> argparse.ArgumentParser:
     run.add_argument("--state-dir", type=Path, help="directory for persisted controller states")
     run.add_argument("--no-telemetry", action="store_true", help="publish nothing")
     run.add_argument(
+        "--metrics",
+        metavar="HOST:PORT",
+        help="serve Prometheus metrics on this loopback address, e.g. 127.0.0.1:9108 "
+        "(off by default; docs/metrics.md)",
+    )
+    run.add_argument(
         "--health-file",
+        "--file",
+        dest="health_file",
         type=Path,
         metavar="PATH",
         help="touch PATH while every loop completes on-time cycles with its PLC "
@@ -98,7 +121,13 @@ def _build_parser() -> argparse.ArgumentParser:
         help="exit 0 if the health file of a running gateway is fresh (container HEALTHCHECK)",
     )
     health.add_argument(
-        "--file", type=Path, required=True, metavar="PATH", help="the --health-file of 'run'"
+        "--health-file",
+        "--file",
+        dest="file",
+        type=Path,
+        required=True,
+        metavar="PATH",
+        help="the --health-file of 'run' (--file is the same option)",
     )
     health.add_argument(
         "--max-age",
@@ -160,6 +189,12 @@ def _build_parser() -> argparse.ArgumentParser:
     router.add_argument(
         "--multicast-scouting", action="store_true", help="announce the router by UDP multicast"
     )
+    from apc_gateway.console.cli import add_console_parsers
+
+    add_console_parsers(sub)
+    from apc_gateway.historian.cli import add_historian_parsers
+
+    add_historian_parsers(sub)
 
     sim = sub.add_parser(
         "simulate",
@@ -512,6 +547,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
     from apc_gateway.app import LoopSpec, install_stop_handlers, run_service
     from apc_gateway.config import ConfigError, load_loop_configs
+    from apc_gateway.metrics import compose
     from apc_gateway.service_health import ServiceHealth
 
     try:
@@ -555,6 +591,28 @@ def _cmd_run(args: argparse.Namespace) -> int:
     for spec in specs:  # legal but risky: logged at every start, judged at this --speed
         for line in _warnings(spec.config, spec.path, args.speed, files=False):
             logging.getLogger("apc_gateway.cli").warning("%s", line.replace(": warning: ", ": ", 1))
+    metrics = server = None
+    loops_out: list = []
+    if args.metrics is not None:
+        from apc_gateway.metrics import GatewayMetrics, MetricsServer, parse_listen
+
+        try:
+            host, port = parse_listen(args.metrics)
+        except ValueError as exc:
+            print(f"apc-gateway: --metrics {exc}", file=sys.stderr)
+            return 2
+        metrics = GatewayMetrics(loops_out)
+        try:
+            server = MetricsServer(metrics, host, port)
+        except OSError as exc:
+            print(
+                f"apc-gateway: --metrics {args.metrics}: cannot listen ({exc.strerror or exc})",
+                file=sys.stderr,
+            )
+            return 2
+        logging.getLogger("apc_gateway.cli").info(
+            "Prometheus metrics on http://%s:%d/metrics", *server.address
+        )
     health = ServiceHealth.from_environment(
         {c.name: c.period_s / args.speed for c in configs}, health_file=args.health_file
     )
@@ -576,7 +634,11 @@ def _cmd_run(args: argparse.Namespace) -> int:
             speed=args.speed,
             state_dir=args.state_dir,
             telemetry=not args.no_telemetry,
-            on_cycle=health.on_cycle if health.active else None,
+            on_cycle=compose(
+                health.on_cycle if health.active else None,
+                metrics.observe if metrics is not None else None,
+            ),
+            loops_out=loops_out,
         )
 
     health.start()
@@ -588,6 +650,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
     finally:
         health.stopping()
         health.close()
+        if server is not None:
+            server.close()
     return 0
 
 
@@ -815,6 +879,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     except UsageError as exc:
         print(exc, file=sys.stderr)
         return 2
+    except SystemExit as exc:  # --help, --version
+        return exc.code if isinstance(exc.code, int) else 0
     logging.basicConfig(
         level=args.log_level,
         stream=sys.stderr,
@@ -836,6 +902,21 @@ def main(argv: Sequence[str] | None = None) -> int:
         "router": _cmd_router,
         "simulate": _cmd_simulate,
     }
+    if args.command in ("historian", "export"):
+        from apc_gateway.historian import cli as historian_cli
+
+        run = (
+            historian_cli.run_historian if args.command == "historian" else historian_cli.run_export
+        )
+        return run(args)
+    if args.command in ("cmd", "status", "events"):
+        from apc_gateway.console import cli as console_cli
+
+        return {
+            "cmd": console_cli.run_cmd,
+            "status": console_cli.run_status,
+            "events": console_cli.run_events,
+        }[args.command](args)
     if args.command in commands:
         return commands[args.command](args)
     if args.command == "bench" and args.bench == "controller":

@@ -29,8 +29,9 @@ from apc_gateway.control.errors import ControlError
 from apc_gateway.fieldbus.base import FieldbusAdapter, FieldbusError, Quality, Reading
 from apc_gateway.telemetry.base import NullSink, TelemetrySink
 
+from .audit import audit_record, command_who, log_audit
 from .clock import Clock, MonotonicClock, StopWaker
-from .commands import AckCommand, CommandInbox, LimitsCommand, ModeCommand, SetpointCommand
+from .commands import CommandInbox
 from .controller_factory import build_controller
 from .fault_book import FaultBook
 from .guard import ends_task
@@ -39,6 +40,7 @@ from .loop_state import LoopPersistence
 from .measurements import Measurements
 from .mode_register import ModeRegister
 from .modes import Mode, ModeMachine
+from .operator_commands import apply_commands
 from .plan import SignalPlan
 from .reporting import snapshot, telemetry_record
 from .schedule import PeriodicSchedule
@@ -165,21 +167,32 @@ class ControlLoop:
 
     # ------------------------------------------------------------------ events
     def event(self, kind: str, severity: str, message: str, data: Mapping[str, Any]) -> None:
-        """Publish one event on the loop's event channel (never blocks)."""
+        """Publish one event on the loop's event channel (never blocks).
+
+        An audit event (:data:`~apc_gateway.runtime.audit.AUDIT_KINDS`) is also written to
+        the journal as a structured record (:func:`~apc_gateway.runtime.audit.log_audit`).
+        """
+        now = self.clock.wall()
+        payload = dict(data)
+        if kind.startswith("command_") and "who" not in payload:
+            payload["who"] = command_who(payload.get("by"), payload.get("source"))
+        record = audit_record(self.config.site, self.name, now, kind, message, payload)
+        if record is not None:
+            log_audit(record)
         # The sink stamps schema, site, loop and sequence number.
         self.sink.publish_event(
             self.name,
-            {
-                "time": self.clock.wall(),
-                "kind": kind,
-                "severity": severity,
-                "message": message,
-                "data": dict(data),
-            },
+            {"time": now, "kind": kind, "severity": severity, "message": message, "data": payload},
         )
 
-    def _set_mode(self, mode: Mode, reason: str, *, planned: bool = False) -> None:
-        """Change mode; an automatic change (not requested, not planned) is a WARNING."""
+    def set_mode(
+        self, mode: Mode, reason: str, *, planned: bool = False, who: str | None = None
+    ) -> None:
+        """Change mode; an automatic change (not requested, not planned) is a WARNING.
+
+        ``who`` asked for it (audit trail): default ``"PLC register"`` for a request,
+        ``"gateway"`` for the loop's own decisions.
+        """
         old = self.status.mode
         if mode == old:
             return
@@ -197,7 +210,12 @@ class ControlLoop:
             "mode_change",
             "info" if requested else "warning",
             f"mode {old.name} -> {mode.name}: {reason}",
-            {"from": old.name, "to": mode.name, "reason": reason},
+            {
+                "from": old.name,
+                "to": mode.name,
+                "reason": reason,
+                "who": who or ("PLC register" if "request" in reason else "gateway"),
+            },
         )
         if mode == Mode.AUTO and self.controller is not None:
             self.controller.begin_bumpless_transfer(self.config.mode.bumpless_cycles)
@@ -230,7 +248,7 @@ class ControlLoop:
                     _log.exception("%s: unexpected error in the cycle", self.name)
                     self.faults.raise_("internal", f"internal error: {exc!r}"[:300])
                     self.modes.mode = Mode.HOLD
-                    self._set_mode(Mode.HOLD, "internal error")
+                    self.set_mode(Mode.HOLD, "internal error")
                     self._gap = True
                 finished = self.clock.now()
                 overruns = schedule.overruns
@@ -286,10 +304,10 @@ class ControlLoop:
         self._handle_mode_register(reading, good)
         self.setpoints.read_registers(reading, writes, st.mode != Mode.MONITOR)
         self.limits.read_registers(reading, writes, st.mode != Mode.MONITOR)
-        self._publish_setpoints()
+        self.publish_setpoints()
         changed, reason = self.modes.observe(inputs_good=good, comm_ok=True)
         if changed:
-            self._set_mode(self.modes.mode, reason)
+            self.set_mode(self.modes.mode, reason)
             self.mode_register.assert_next = True
         u = self._act(reading, y, bad, writes)
         self.mode_register.stage(writes, self.plan.mode, st.mode)
@@ -325,7 +343,7 @@ class ControlLoop:
         else:
             changed, reason = self.modes.write_failed()
         if changed:
-            self._set_mode(self.modes.mode, reason)
+            self.set_mode(self.modes.mode, reason)
         self.mode_register.link_lost()
         # the plant's inputs are unknown while the link is down (the PLC may have shed):
         # the histories restart from measured data
@@ -346,22 +364,44 @@ class ControlLoop:
             v = 0.0
         self._ack_seen = v
 
-    def acknowledge(self, output: str | None, source: str) -> list[str]:
+    def acknowledge(
+        self, output: str | None, source: str, *, who: str | None = None, rid: str | None = None
+    ) -> list[str]:
         """Accept latched measurements as they read now (one output, or all).
+
+        Parameters
+        ----------
+        output : str or None
+            One output, or every latched one.
+        source : str
+            The path: ``"ack register"`` or ``"command"``.
+        who : str, optional
+            Who asked (audit trail; default: `source`).
+        rid : str, optional
+            The command's ``id``.
 
         Returns
         -------
         list of str
             The outputs that were latched.
         """
+        latched = dict(self.measurements.latched())
         released = self.measurements.acknowledge(output)
         names = ", ".join(released) or "nothing latched"
-        _log.warning("%s: acknowledged by %s: %s", self.name, source, names)
+        _log.warning("%s: acknowledged by %s: %s", self.name, who or source, names)
         self.event(
             "acknowledged",
             "warning",
             f"latched measurements acknowledged by {source}: {names}",
-            {"outputs": released, "source": source},
+            {
+                "outputs": released,
+                "source": source,
+                "who": who or source,
+                "requested": output,
+                "latched": {k: v for k, v in latched.items() if k in released},
+                "values": {k: self.status.y.get(k) for k in released},
+                "id": rid,
+            },
         )
         if released:
             self._gap = True  # the controller restarts from the acknowledged values
@@ -409,47 +449,14 @@ class ControlLoop:
             reading.get(self.plan.mode), self.modes, inputs_good=good
         )
         if mode is not None:
-            self._set_mode(mode, reason)
+            self.set_mode(mode, reason)
 
     # --------------------------------------------- operator commands (runtime.commands)
     def _apply_commands(self) -> None:
-        """Apply the commands accepted since the last cycle, oldest first."""
-        assert self.commands is not None
-        for accepted in self.commands.drain():
-            cmd = accepted.command
-            if isinstance(cmd, ModeCommand):  # the PLC mode register's path
-                changed, reason = self.modes.request(cmd.mode, inputs_good=self.status.inputs_good)
-                if changed:
-                    self._set_mode(cmd.mode, "operator request (command)")
-                    self.mode_register.assert_next = True  # show it in the PLC's register
-                    self.commands.applied(accepted, f"mode is {cmd.mode.name}")
-                elif cmd.mode == self.status.mode:
-                    self.commands.applied(accepted, reason)
-                else:
-                    self.commands.not_applied(accepted, reason)
-            elif isinstance(cmd, SetpointCommand):
-                text = self.setpoints.command(cmd.index, cmd.value)
-                self._publish_setpoints()
-                self.commands.applied(accepted, f"{text} (until its PLC register changes)")
-            elif isinstance(cmd, LimitsCommand):
-                ok, text = self.limits.request(cmd.index, cmd.low, cmd.high, "command")
-                if ok:
-                    self._publish_setpoints()
-                    self.commands.applied(accepted, text)
-                else:
-                    self.commands.not_applied(accepted, text)
-            elif isinstance(cmd, AckCommand):
-                released = self.acknowledge(cmd.output, "command")
-                self.commands.applied(accepted, f"released: {', '.join(released) or 'none'}")
-            elif self.controller is None:
-                self.commands.not_applied(
-                    accepted, "no controller yet (it starts from the initial covariance)"
-                )
-            else:
-                self.controller.request_covariance_reset()
-                self.commands.applied(accepted, "covariance reset requested")
+        """Apply the commands accepted since the last cycle (:mod:`.operator_commands`)."""
+        apply_commands(self)
 
-    def _publish_setpoints(self) -> None:
+    def publish_setpoints(self) -> None:
         """Status shows the setpoints the controller tracks: clamped into the limits."""
         clamped = self.limits.clamp(self.setpoints.values)
         self.status.ysp = dict(zip(self.plan.outputs, clamped.tolist(), strict=True))
@@ -550,7 +557,10 @@ class ControlLoop:
             else:  # MANUAL (the HMI drives the commands) and MONITOR: learn from the plant
                 u = u_now
                 ctrl.track(y, u, adapt=adapt)
-                u = None if mode == Mode.MONITOR else u
+                if mode == Mode.MONITOR:
+                    if applied is not None:  # show what the plant has (read-back)
+                        self.status.u = dict(zip(self.plan.inputs, applied.tolist(), strict=True))
+                    u = None
         except ControlError as exc:  # cannot happen with validated data; never write from it
             self.faults.raise_("controller", f"controller refused the sample: {exc}")
             self._gap = True
@@ -618,9 +628,7 @@ class ControlLoop:
             try:
                 await self._guarded("write", self.adapter.write(writes))
                 if on_stop != "keep":
-                    self._set_mode(
-                        Mode[on_stop], "gateway stopping: loop handed back", planned=True
-                    )
+                    self.set_mode(Mode[on_stop], "gateway stopping: loop handed back", planned=True)
                 _log.info("%s: stop: wrote %s", self.name, _describe(writes, self.plan.mode))
             except (FieldbusError, ValueError) as exc:
                 _log.error("%s: stop: could not hand the loop back: %s", self.name, exc)
