@@ -331,6 +331,8 @@ def _load_config_file(path: str) -> zenoh.Config:
 
 load_config_file = _load_config_file
 """Load a Zenoh config file, resolving its relative paths (shared with the router)."""
+
+
 def open_session(settings: ZenohSettings) -> zenoh.Session:
     """Open a zenoh session for `settings` (for client modules such as the console).
 
