@@ -820,7 +820,8 @@ def _cmd_bench_gateway(args: argparse.Namespace) -> int:
         f"requests) pinned to one core in {args.blocks} interleaved blocks, the responders "
         "to another; CPU per cycle = process CPU / cycles (medians over the blocks)"
     )
-    head = ["loops", "req/cyc", "CPU us", "floor us", "x floor", "loops/core", "missed"]
+    head = ["loops", "req/cyc", "CPU us", "floor us", "x floor", "I/O us", "I/O x fl"]
+    head += ["loops/core", "missed"]
     head += ["lat p50", "lat p99", "jit p50", "jit p99"]
     if args.baseline is not None:
         head += ["before us", "x before"]
@@ -828,6 +829,7 @@ def _cmd_bench_gateway(args: argparse.Namespace) -> int:
     for r in runs:
         row = [f"{r.loops:10d}", f"{r.requests_per_cycle:10.2f}", f"{r.cpu_us_per_cycle:10.0f}"]
         row += [f"{r.floor_cpu_us_per_cycle:10.0f}", f"{r.ratio:10.2f}"]
+        row += [f"{r.io_cpu_us_per_cycle:10.0f}", f"{r.io_ratio:10.2f}"]
         row += [f"{r.loops_per_core:10.0f}", f"{r.missed_cycles:10d}"]
         row += [f"{v:10.2f}" for v in (r.latency_p50_ms, r.latency_p99_ms)]
         row += [f"{v:10.2f}" for v in (r.jitter_p50_ms, r.jitter_p99_ms)]
@@ -836,7 +838,9 @@ def _cmd_bench_gateway(args: argparse.Namespace) -> int:
             row += [f"{b:10.0f}", f"{r.cpu_us_per_cycle / b:10.2f}"]
         print(" ".join(row))
     print("(ms for latency = read -> compute -> write, jitter = start after the deadline;")
-    print(" loops/core = 100 ms / CPU per cycle; a shared machine: compare within a run)")
+    print(" I/O = the loops' adapters alone: the same requests on the same deadlines, no")
+    print(" validation, controller or telemetry; loops/core = 100 ms / CPU per cycle;")
+    print(" a shared machine: compare within a run)")
     return 0
 
 

@@ -56,6 +56,8 @@ class GatewayRun:
     cpu_us_per_cycle: float
     floor_cpu_us_per_cycle: float
     ratio: float
+    io_cpu_us_per_cycle: float
+    io_ratio: float
     loops_per_core: float
     baseline_cpu_us_per_cycle: float | None
     missed_cycles: int
@@ -225,6 +227,7 @@ def _one_count(
         gw: list[dict[str, Any]] = []
         fl: list[dict[str, Any]] = []
         bl: list[dict[str, Any]] = []
+        io: list[dict[str, Any]] = []
         for _ in range(blocks):
             gw.append(
                 _child(
@@ -236,6 +239,7 @@ def _one_count(
                     [sys.executable, "-m", "apc_gateway.bench.floor", json.dumps(floor_job)], gw_cpu
                 )
             )
+            io.append(_child([sys.executable, worker, json.dumps(job | {"io_only": True})], gw_cpu))
             if baseline is not None:
                 env = dict(os.environ, PYTHONPATH=str(baseline))
                 old = job | {
@@ -260,6 +264,7 @@ def _one_count(
 
     cpu = per_cycle(gw)
     floor = per_cycle(fl)
+    io_cpu = per_cycle(io)
     latency = np.concatenate([r["latency_ms"] for r in gw]) if gw else np.zeros(1)
     jitter = np.concatenate([r["jitter_ms"] for r in gw]) if gw else np.zeros(1)
     modes: dict[str, int] = {}
@@ -275,6 +280,8 @@ def _one_count(
         cpu_us_per_cycle=cpu,
         floor_cpu_us_per_cycle=floor,
         ratio=cpu / floor,
+        io_cpu_us_per_cycle=io_cpu,
+        io_ratio=io_cpu / floor,
         loops_per_core=1e6 * period / cpu,
         baseline_cpu_us_per_cycle=per_cycle(bl) if bl else None,
         missed_cycles=sum(r["missed"] for r in gw),

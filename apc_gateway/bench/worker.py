@@ -96,13 +96,87 @@ async def _run(job: dict[str, Any]) -> dict[str, Any]:
     }
 
 
+async def _run_io(job: dict[str, Any]) -> dict[str, Any]:
+    """The gateway's fieldbus I/O alone: each loop's adapter reads and writes per period.
+
+    The same adapters as a loop (``build_adapter`` of the loop file), the same requests
+    (every read block, then the inputs and the heartbeat written), on the same staggered
+    deadlines with a plain sleep; no validation, controller, telemetry or persistence.
+    That is the Modbus I/O share of a cycle, to set beside the raw-client floor.
+    """
+    from apc_gateway.app import build_adapter
+    from apc_gateway.config import load_loop_config
+    from apc_gateway.runtime.plan import HEARTBEAT
+
+    base = load_loop_config(Path(job["config"]))
+    period = base.period_s / float(job["speed"])
+    writes: dict[str, float] = {
+        i.name: i.initial if i.initial is not None else i.safe for i in base.inputs
+    }
+    adapters = []
+    for port in job["ports"]:
+        plant: dict[str, Any] = {"port": port}
+        if job.get("write_read", "off") != "off":
+            plant["write_read"] = job["write_read"]
+        cfg = base.model_copy(update={"plant": base.plant.model_copy(update=plant)})
+        adapters.append(build_adapter(cfg))
+    counts = [0, 0]  # cycles, failed cycles
+    stop = asyncio.Event()
+
+    async def one(adapter: Any, start: float) -> None:
+        await adapter.connect()
+        k = 0
+        beat = dict(writes)
+        while not stop.is_set():
+            delay = start + k * period - time.monotonic()
+            if delay > 0:
+                await asyncio.sleep(delay)
+            try:
+                await adapter.read()
+                beat[HEARTBEAT] = float(k % 1000)
+                await adapter.write(beat)
+                counts[0] += 1
+            except Exception:
+                counts[1] += 1
+            k += 1
+            now = time.monotonic()
+            if now > start + k * period:  # an overrun skips the missed slots
+                k = int((now - start) / period) + 1
+
+    t0 = time.monotonic() + 0.2
+    n = len(adapters)
+    tasks = [
+        asyncio.ensure_future(one(a, t0 + period * k / n)) for k, a in enumerate(adapters)
+    ]
+    await asyncio.sleep(float(job["warmup"]))
+    c0, f0 = counts
+    req0 = sum(a.stats.requests for a in adapters)
+    cpu0, wall0 = time.process_time(), time.perf_counter()
+    await asyncio.sleep(float(job["duration"]))
+    cpu1, wall1 = time.process_time(), time.perf_counter()
+    c1, f1 = counts
+    req1 = sum(a.stats.requests for a in adapters)
+    stop.set()
+    await asyncio.gather(*tasks, return_exceptions=True)
+    for a in adapters:
+        await a.close()
+    return {
+        "cpu_s": cpu1 - cpu0,
+        "wall_s": wall1 - wall0,
+        "cycles": c1 - c0,
+        "failed": f1 - f0,
+        "requests": req1 - req0,
+    }
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the job given as one JSON argument; print the result as one JSON line."""
     import logging
 
     logging.basicConfig(level=logging.ERROR)
     args = sys.argv[1:] if argv is None else argv
-    result = asyncio.run(_run(json.loads(args[0])))
+    job = json.loads(args[0])
+    result = asyncio.run(_run_io(job) if job.get("io_only") else _run(job))
     print(json.dumps(result), flush=True)
     return 0
 

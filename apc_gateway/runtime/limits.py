@@ -61,6 +61,8 @@ class OperatorLimits:
             [o.operating_limits[1] if o.operating_limits else np.inf for o in config.outputs]
         )
         self.clamped = np.zeros(len(config.outputs), dtype=bool)
+        self._last_key: tuple[bytes, bytes, bytes] | None = None
+        self._last_values: np.ndarray | None = None
         self.changed = True
         """Whether the limits changed since the controller last took them."""
         self._event = event
@@ -166,7 +168,19 @@ class OperatorLimits:
 
     # ------------------------------------------------------------- clamping
     def clamp(self, ysp: np.ndarray) -> np.ndarray:
-        """Clamp the active setpoints into the limits; publish clamping edges; ``(r,)``."""
+        """Clamp the active setpoints into the limits; publish clamping edges; ``(r,)``.
+
+        Called every cycle with mostly the same setpoints and limits: the result of the
+        last call is reused while both are unchanged (no edge can occur then).
+        """
+        key = (np.asarray(ysp, dtype=float).tobytes(), self.low.tobytes(), self.high.tobytes())
+        if key == self._last_key and self._last_values is not None:
+            return self._last_values.copy()
+        values = self._clamp(ysp)
+        self._last_key, self._last_values = key, values
+        return values.copy()
+
+    def _clamp(self, ysp: np.ndarray) -> np.ndarray:
         result = clamp_setpoints(ysp, self.low, self.high)
         for i in np.flatnonzero(result.clamped != self.clamped):
             name = self.plan.outputs[i]
