@@ -300,6 +300,8 @@ def _figures(
     received = sent = gaps_out = gaps_in = 0
     ages: list[float] = []
     left_auto = 0
+    left_in_outage = 0
+    not_auto_modes: dict[str, int] = {}
     for recs in records.values():
         recs.sort(key=lambda r: r[0])
         received += len(recs)
@@ -316,6 +318,9 @@ def _figures(
                 ages.append(1e3 * (t_arr - t_rec))
             if mode != "AUTO" and t_rec > t_start + 3.0:
                 left_auto += 1
+                not_auto_modes[mode] = not_auto_modes.get(mode, 0) + 1
+                if t_kill - 0.5 <= t_rec <= t_back + 1.0:
+                    left_in_outage += 1
     age = np.array(ages) if ages else np.zeros(1)
     return {
         "loops_expected": expected,
@@ -331,4 +336,6 @@ def _figures(
         "age_p99_ms": float(np.percentile(age, 99)),
         "age_max_ms": float(age.max()),
         "records_not_in_auto": left_auto,
+        "records_not_in_auto_by_mode": not_auto_modes,
+        "records_not_in_auto_during_outage": left_in_outage,
     }

@@ -145,9 +145,7 @@ async def _run_io(job: dict[str, Any]) -> dict[str, Any]:
 
     t0 = time.monotonic() + 0.2
     n = len(adapters)
-    tasks = [
-        asyncio.ensure_future(one(a, t0 + period * k / n)) for k, a in enumerate(adapters)
-    ]
+    tasks = [asyncio.ensure_future(one(a, t0 + period * k / n)) for k, a in enumerate(adapters)]
     await asyncio.sleep(float(job["warmup"]))
     c0, f0 = counts
     req0 = sum(a.stats.requests for a in adapters)
