@@ -8,8 +8,6 @@ a-priori prediction, and keeps the latches and the error band between cycles.
 
 from __future__ import annotations
 
-from collections import deque
-
 import numpy as np
 
 from apc_gateway.config.models import LoopConfig
@@ -78,7 +76,9 @@ class Measurements:
             for o in config.outputs
         ]
         self._steps = prior_step_responses(config, _MOTION_SAMPLES)
-        self._du: deque[np.ndarray] = deque(maxlen=_MOTION_SAMPLES)
+        # input increments, newest first: rows 0.._du_n-1 of a fixed buffer (N, s)
+        self._du = np.zeros((_MOTION_SAMPLES, len(config.inputs)))
+        self._du_n = 0
         self._u_prev: np.ndarray | None = None
         self.band = PredictionBand(
             [o.model_check_band for o in config.outputs],
@@ -111,7 +111,14 @@ class Measurements:
             Samples since each output's last measured value entered the histories (1 in
             normal operation).
         """
-        motion = self._motion(inputs)
+        known = self._push_inputs(inputs)
+        # the motion rule is consulted only for a reading equal to its predecessor (a
+        # possible stuck sensor): the prediction is computed only then
+        repeat = any(
+            v.repeats(reading.get(name).value)
+            for name, v in zip(self.names, self.validators, strict=True)
+        )
+        motion = self._motion() if known and repeat else None
         out = [
             v.validate(reading.get(name), t, None if motion is None else motion[:, i])
             for i, (name, v) in enumerate(zip(self.names, self.validators, strict=True))
@@ -134,17 +141,27 @@ class Measurements:
         self.band.update(error, plausible & ~suspect & fresh & (np.asarray(horizon) <= 1))
         return out
 
-    def _motion(self, inputs: np.ndarray | None) -> np.ndarray | None:
-        """Predicted output motion over the last 1..N samples, shape ``(N, r)`` (abs)."""
+    def _push_inputs(self, inputs: np.ndarray | None) -> bool:
+        """Record this cycle's input increment; False when the inputs are unknown."""
         if inputs is None or not np.isfinite(inputs).all():
             self._u_prev = None
-            return None
-        du = np.zeros_like(inputs) if self._u_prev is None else inputs - self._u_prev
+            return False
+        du = self._du
+        du[1:] = du[:-1]  # numpy copies overlapping slices correctly
+        if self._u_prev is None:
+            du[0] = 0.0
+        else:
+            np.subtract(inputs, self._u_prev, out=du[0])
         self._u_prev = np.array(inputs, dtype=float)
-        self._du.appendleft(du)
-        recent = np.array(self._du)  # (m, s), newest first
+        self._du_n = min(self._du_n + 1, len(du))
+        return True
+
+    def _motion(self) -> np.ndarray:
+        """Predicted output motion over the last 1..N samples, shape ``(N, r)`` (abs)."""
+        n = self._du_n
         # the m-th entry: sum over the last m increments of S[j] @ du[j]
-        return np.abs(np.cumsum(np.einsum("jrs,js->jr", self._steps[: len(recent)], recent), 0))
+        contrib = np.matmul(self._steps[:n], self._du[:n, :, None])[:, :, 0]
+        return np.abs(np.cumsum(contrib, 0))
 
     def acknowledge(self, output: str | None = None) -> list[str]:
         """Release the latch of one output (or all); return the outputs that were latched."""

@@ -182,6 +182,10 @@ class SignalValidator:
         self._run_count = 0
         self._run_motion = 0.0
 
+    def repeats(self, value: float) -> bool:
+        """Whether ``value`` equals the reading before it (the frozen check's run goes on)."""
+        return value == self._run_value
+
     def _frozen(self, v: float, t: float, motion: np.ndarray | None) -> str | None:
         c = self.check
         if v != self._run_value:

@@ -71,7 +71,9 @@ async def test_tank_tracks_setpoint_steps_and_publishes_telemetry(subscribers, t
 
 
 async def test_drone_flies_four_waypoints():
-    speed = 10.0
+    # T = 66 ms: at speed 10 a cycle every 6.6 ms wall, which a loaded 2-core host misses
+    # (the flight then lags the plant clock); speed 5 leaves the gateway 13 ms a cycle
+    speed = 5.0
     waypoints = [
         (1.0, 1.0, 1.0, 0.5),
         (2.0, -1.0, 1.5, 0.0),
