@@ -6,6 +6,7 @@
 ``apc-gateway schema``            JSON Schema of the loop file format
 ``apc-gateway demo``              the quadruple tank, emulated, under MIMO-APC control
 ``apc-gateway tail``              live table of the loops' Zenoh telemetry
+``apc-gateway router``            the Zenoh router of a fleet of gateways
 ``apc-gateway cmd SITE/LOOP ...``  operator command (mode, setpoint, ack, reset-covariance)
 ``apc-gateway status [SITE/LOOP]`` state of loops (mode, setpoints, CV/MV, model health)
 ``apc-gateway events [SITE/LOOP]`` recent events the gateways still buffer
@@ -15,6 +16,7 @@
 ``apc-gateway hmi-user add NAME`` the HMI's users file (roles, hashed passwords)
 ``apc-gateway simulate``          offline closed loop against in-process plant models
 ``apc-gateway bench controller``  time one adaptive MIMO-APC step (and a reference MPC)
+``apc-gateway bench gateway``     gateway CPU per cycle beside the raw-client floor
 
 A user mistake (a bad argument) prints one line naming what was wrong and exits 2; no
 traceback.
@@ -172,6 +174,26 @@ def _build_parser() -> argparse.ArgumentParser:
     tail.add_argument("--count", type=_positive_int, help="stop after this many records")
     tail.add_argument("--duration", type=_positive_float, help="stop after this many seconds")
 
+    router = sub.add_parser(
+        "router", help="a Zenoh router the gateways and the consoles connect to (the fleet)"
+    )
+    router.add_argument(
+        "--listen",
+        action="append",
+        metavar="ENDPOINT",
+        help="endpoint to listen on (default tcp/0.0.0.0:7447, or the config file's; repeatable)",
+    )
+    router.add_argument(
+        "--connect", action="append", metavar="ENDPOINT", help="another router (repeatable)"
+    )
+    router.add_argument(
+        "--config",
+        metavar="FILE",
+        help="a Zenoh JSON5 file: TLS, mTLS, access control (deploy/zenoh/router-tls-acl.json5)",
+    )
+    router.add_argument(
+        "--multicast-scouting", action="store_true", help="announce the router by UDP multicast"
+    )
     from apc_gateway.console.cli import add_console_parsers
 
     add_console_parsers(sub)
@@ -247,15 +269,51 @@ def _build_parser() -> argparse.ArgumentParser:
         metavar="N",
         help="robustness draws (default 100 for all scenarios, 0 with --scenario)",
     )
-    gw = bsub.add_parser("gateway", help="N tank loops against emulators at 100 ms")
+    gw = bsub.add_parser(
+        "gateway", help="what a cycle of N tank loops costs the gateway, beside the raw floor"
+    )
     gw.add_argument(
         "--loops",
         type=_positive_int,
         action="append",
         help="loop count of a run (repeatable; default 1, 10 and 100)",
     )
-    gw.add_argument("--duration", type=_positive_float, default=15.0, help="measured s per run")
+    gw.add_argument("--duration", type=_positive_float, default=10.0, help="measured s per block")
+    gw.add_argument("--warmup", type=_positive_float, default=3.0, help="settling s per block")
+    gw.add_argument(
+        "--blocks", type=_positive_int, default=3, help="interleaved gateway/floor blocks"
+    )
+    gw.add_argument(
+        "--layout",
+        choices=("3req", "fc23", "1req"),
+        default="3req",
+        help="3req: the tank file as shipped; fc23: write_read = 'fc23' (2 requests); "
+        "1req: measurements mirrored into holding registers (1 request)",
+    )
+    gw.add_argument(
+        "--baseline",
+        type=Path,
+        metavar="DIR",
+        help="also run the gateway of another checkout (its apc_gateway on PYTHONPATH)",
+    )
     gw.add_argument("--no-telemetry", action="store_true", help="no Zenoh session")
+    fleet = bsub.add_parser(
+        "fleet", help="G gateways of L loops behind one router, in network namespaces (root)"
+    )
+    fleet.add_argument("--gateways", type=_positive_int, default=10, help="gateway processes")
+    fleet.add_argument("--loops", type=_positive_int, default=10, help="loops per gateway")
+    fleet.add_argument("--duration", type=_positive_float, default=30.0, help="measured s")
+    fleet.add_argument(
+        "--outage", type=_positive_float, default=3.0, help="s the router stays killed"
+    )
+    fleet.add_argument(
+        "--delay-ms", type=float, default=0.0, help="netem delay on the router's link, each way"
+    )
+    fleet.add_argument(
+        "--loss-pct", type=float, default=0.0, help="netem loss on the router's link, each way"
+    )
+    fleet.add_argument("--layout", choices=("3req", "fc23"), default="fc23")
+    fleet.add_argument("--json", action="store_true", help="print one JSON object")
     gw.add_argument("--json", action="store_true", help="print one JSON object")
     return parser
 
@@ -406,7 +464,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
 
 def _cmd_check(args: argparse.Namespace) -> int:
     from apc_gateway.config import ConfigError, load_loop_config
-    from apc_gateway.config.checks import conflicts, errors_for
+    from apc_gateway.config.checks import conflicts, errors_for, notes_for
     from apc_gateway.config.loader import cut
 
     bad = False
@@ -435,6 +493,8 @@ def _cmd_check(args: argparse.Namespace) -> int:
             f"{path}: ok (loop {cfg.name!r}, {len(cfg.outputs)} outputs, {len(cfg.inputs)} "
             f"inputs, {cfg.plant.protocol}, period {cfg.period_s:g} s)"
         )
+        for line in notes_for(cfg, path=path):
+            print(line)
         for line in _warnings(cfg, Path(path), 1.0, files=True):
             print(line, file=sys.stderr)
     for line in conflicts(loaded):
@@ -637,6 +697,35 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     return run_demo(speed=args.speed, out_dir=args.out, plot_png=not args.no_plot)
 
 
+def _cmd_router(args: argparse.Namespace) -> int:
+    import signal
+    import threading
+
+    from apc_gateway.telemetry.router import RouterSettings, run_router
+    from apc_gateway.telemetry.zenoh_sink import TelemetryError
+
+    listen = tuple(args.listen) if args.listen else None
+    try:
+        settings = RouterSettings(
+            listen=listen if listen or args.config else ("tcp/0.0.0.0:7447",),
+            connect=tuple(args.connect or ()),
+            config_file=args.config,
+            multicast_scouting=args.multicast_scouting,
+        )
+    except ValueError as exc:
+        print(f"apc-gateway router: {exc}", file=sys.stderr)
+        return 2
+    stop = threading.Event()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: stop.set())
+    try:
+        run_router(settings, stop)
+    except TelemetryError as exc:
+        print(f"apc-gateway router: {exc}", file=sys.stderr)
+        return 1
+    return 0
+
+
 def _cmd_tail(args: argparse.Namespace) -> int:
     import asyncio
 
@@ -745,38 +834,76 @@ def _cmd_bench_gateway(args: argparse.Namespace) -> int:
     from apc_gateway.bench.gateway import run_gateway_bench
 
     counts = tuple(args.loops or (1, 10, 100))
-    runs = run_gateway_bench(counts, args.duration, telemetry=not args.no_telemetry)
+    runs = run_gateway_bench(
+        counts,
+        args.duration,
+        telemetry=not args.no_telemetry,
+        layout=args.layout,
+        warmup_s=args.warmup,
+        blocks=args.blocks,
+        baseline=args.baseline,
+    )
     if args.json:
         print(json.dumps({"runs": [r.as_json() for r in runs]}))
         return 0
-    print("N tank loops in AUTO against N emulators (child process), period 100 ms;")
-    print("latency = read -> compute -> write of one cycle; raw RTT = bare-socket Modbus request")
-    head = (
-        "loops",
-        "cycles",
-        "req/cyc",
-        "lat p50",
-        "lat p99",
-        "jit p99",
-        "missed",
-        "CPU",
-        "raw RTT",
-        "raw b2b",
-        "lat/raw",
-    )
     print(
-        "{:>5s} {:>7s} {:>7s} {:>8s} {:>8s} {:>8s} {:>6s} {:>6s} {:>8s} {:>8s} {:>7s}".format(*head)
+        f"N tank loops in AUTO at a 100 ms period, layout {args.layout}, telemetry "
+        f"{'off' if args.no_telemetry else 'on'}; the gateway and the raw-client floor (same "
+        f"requests) pinned to one core in {args.blocks} interleaved blocks, the responders "
+        "to another; CPU per cycle = process CPU / cycles (medians over the blocks)"
     )
+    head = ["loops", "req/cyc", "CPU us", "floor us", "x floor", "I/O us", "I/O x fl"]
+    head += ["loops/core", "missed"]
+    head += ["lat p50", "lat p99", "jit p50", "jit p99"]
+    if args.baseline is not None:
+        head += ["before us", "x before"]
+    print(" ".join(f"{h:>10s}" for h in head))
     for r in runs:
-        print(
-            f"{r.loops:5d} {r.cycles:7d} {r.requests_per_cycle:7.2f} {r.latency_p50_ms:8.3f} "
-            f"{r.latency_p99_ms:8.3f} {r.jitter_p99_ms:8.3f} {r.missed_cycles:6d} "
-            f"{r.cpu_share:6.3f} {r.raw_rtt_p50_ms:8.3f} {r.raw_rtt_back_to_back_p50_ms:8.3f} "
-            f"{r.latency_p50_ms / r.raw_rtt_p50_ms:7.2f}"
+        row = [f"{r.loops:10d}", f"{r.requests_per_cycle:10.2f}", f"{r.cpu_us_per_cycle:10.0f}"]
+        row += [f"{r.floor_cpu_us_per_cycle:10.0f}", f"{r.ratio:10.2f}"]
+        row += [f"{r.io_cpu_us_per_cycle:10.0f}", f"{r.io_ratio:10.2f}"]
+        row += [f"{r.loops_per_core:10.0f}", f"{r.missed_cycles:10d}"]
+        row += [f"{v:10.2f}" for v in (r.latency_p50_ms, r.latency_p99_ms)]
+        row += [f"{v:10.2f}" for v in (r.jitter_p50_ms, r.jitter_p99_ms)]
+        if r.baseline_cpu_us_per_cycle is not None:
+            b = r.baseline_cpu_us_per_cycle
+            row += [f"{b:10.0f}", f"{r.cpu_us_per_cycle / b:10.2f}"]
+        print(" ".join(row))
+    print("(ms for latency = read -> compute -> write, jitter = start after the deadline;")
+    print(" I/O = the loops' adapters alone: the same requests on the same deadlines, no")
+    print(" validation, controller or telemetry; loops/core = 100 ms / CPU per cycle;")
+    print(" a shared machine: compare within a run)")
+    return 0
+
+
+def _cmd_bench_fleet(args: argparse.Namespace) -> int:
+    from apc_gateway.bench.fleet import run_fleet_bench
+
+    try:
+        result = run_fleet_bench(
+            args.gateways,
+            args.loops,
+            duration_s=args.duration,
+            outage_s=args.outage,
+            delay_ms=args.delay_ms,
+            loss_pct=args.loss_pct,
+            layout=args.layout,
         )
-    print("(ms; raw RTT = one bare request paced at the period during the run, raw b2b =")
-    print(" back to back before it; lat/raw = cycle latency in raw round trips; CPU = this")
-    print(" process's CPU seconds per wall second)")
+    except KeyboardInterrupt:
+        print("apc-gateway bench fleet: interrupted (namespaces removed)", file=sys.stderr)
+        return 130
+    if "skipped" in result:
+        print(f"apc-gateway bench fleet: skipped: {result['skipped']}", file=sys.stderr)
+        if args.json:
+            print(json.dumps(result))
+        return 0
+    if args.json:
+        print(json.dumps(result))
+        return 0
+    width = max(len(k) for k in result)
+    for key, value in result.items():
+        shown = f"{value:.2f}" if isinstance(value, float) else str(value)
+        print(f"{key:<{width}}  {shown}")
     return 0
 
 
@@ -808,6 +935,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         "certs": _cmd_certs,
         "demo": _cmd_demo,
         "tail": _cmd_tail,
+        "router": _cmd_router,
         "simulate": _cmd_simulate,
     }
     if args.command in ("historian", "export"):
@@ -837,6 +965,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         return _cmd_bench_gateway(args)
     if args.command == "bench" and args.bench == "quality":
         return _cmd_bench_quality(args)
+    if args.command == "bench" and args.bench == "fleet":
+        return _cmd_bench_fleet(args)
     print(f"apc-gateway: unknown command {args.command!r}", file=sys.stderr)
     return 2
 

@@ -284,6 +284,10 @@ class ModbusPlant(_Model):
     time_modbus: Register | None = None
     """Register where the plant publishes its own clock, s (plant emulators and simulators
     do); the gateway warns when that clock runs at another speed than its --speed."""
+    write_read: Literal["off", "fc23"] = "off"
+    """``"fc23"``: write the holding registers and read the holding block in one Read/Write
+    Multiple Registers request (function 23) where the PLC supports it; the block then
+    serves the next cycle's read (see ``docs/performance.md``)."""
 
     @model_validator(mode="after")
     def _backoff(self) -> ModbusPlant:
