@@ -12,6 +12,9 @@
 ``apc-gateway historian``         record every loop's telemetry and events (SQLite, PostgreSQL)
 ``apc-gateway export SITE/LOOP``  a loop's history as a data file (CSV with units)
 ``apc-gateway simulate``          offline closed loop against in-process plant models
+``apc-gateway steptest LOOP``     step test of a loop's inputs in TEST mode, to a data file
+``apc-gateway identify DATA``     fit the loop's model to a data file; --write the prior
+``apc-gateway record SITE/LOOP``  a running loop's telemetry to a data file
 ``apc-gateway bench controller``  time one adaptive MIMO-APC step (and a reference MPC)
 
 A user mistake (a bad argument) prints one line naming what was wrong and exits 2; no
@@ -173,6 +176,9 @@ def _build_parser() -> argparse.ArgumentParser:
     from apc_gateway.historian.cli import add_historian_parsers
 
     add_historian_parsers(sub)
+    from apc_gateway.commissioning.cli import add_commissioning_parsers
+
+    add_commissioning_parsers(sub)
 
     sim = sub.add_parser(
         "simulate",
@@ -523,6 +529,12 @@ def _cmd_run(args: argparse.Namespace) -> int:
     from apc_gateway.config.checks import conflicts, errors_for
 
     problems = [e for sp in specs for e in errors_for(sp.config, path=sp.path)]
+    problems += [
+        f"{sp.path}: controller.prior: missing: the loop has no model to control with "
+        "(apc-gateway steptest, then apc-gateway identify --write; docs/commissioning.md)"
+        for sp in specs
+        if sp.config.controller.prior is None
+    ]
     problems += conflicts([(sp.config, sp.path) for sp in specs]) + _preflight(specs)
     if problems:
         for line in problems:
@@ -785,6 +797,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             historian_cli.run_historian if args.command == "historian" else historian_cli.run_export
         )
         return run(args)
+    if args.command in ("steptest", "identify", "record"):
+        from apc_gateway.commissioning import cli as commissioning_cli
+
+        return getattr(commissioning_cli, f"run_{args.command}")(args)
     if args.command in ("cmd", "status", "events"):
         from apc_gateway.console import cli as console_cli
 

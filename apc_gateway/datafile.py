@@ -39,8 +39,11 @@ __all__ = [
     "Column",
     "DataFile",
     "DataFileError",
+    "DataFileWriter",
     "from_telemetry",
     "read_datafile",
+    "telemetry_columns",
+    "telemetry_row",
     "write_datafile",
 ]
 
@@ -229,21 +232,92 @@ def from_telemetry(
     first = recs[0] if recs else {}
     ys = list(outputs or first.get("y", {}))
     us = list(inputs or first.get("u", {}))
+    return DataFile(
+        telemetry_columns(ys, us, units),
+        [telemetry_row(r, ys, us) for r in recs],
+        dict(meta or {}),
+    )
+
+
+def telemetry_columns(
+    outputs: Sequence[str], inputs: Sequence[str], units: Mapping[str, str] | None = None
+) -> list[Column]:
+    """The columns :func:`from_telemetry` writes for these signals (in this order).
+
+    ``time [s], seq, mode, y.*, ysp.*, u.*, e.*, quality.*``.
+    """
+    units = units or {}
     cols = [Column("time", "s"), Column("seq"), Column("mode")]
-    cols += [Column(f"y.{n}", units.get(n, "")) for n in ys]
-    cols += [Column(f"ysp.{n}", units.get(n, "")) for n in ys]
-    cols += [Column(f"u.{n}", units.get(n, "")) for n in us]
-    cols += [Column(f"e.{n}", units.get(n, "")) for n in ys]
-    cols += [Column(f"quality.{n}") for n in ys]
-    rows = []
-    for r in recs:
-        y, ysp, u, e, q = (r.get(k) or {} for k in ("y", "ysp", "u", "prediction_error", "quality"))
-        rows.append(
-            [r.get("time"), r.get("seq"), r.get("mode")]
-            + [y.get(n) for n in ys]
-            + [ysp.get(n) for n in ys]
-            + [u.get(n) for n in us]
-            + [e.get(n) for n in ys]
-            + [q.get(n, "") for n in ys]
-        )
-    return DataFile(cols, rows, dict(meta or {}))
+    cols += [Column(f"y.{n}", units.get(n, "")) for n in outputs]
+    cols += [Column(f"ysp.{n}", units.get(n, "")) for n in outputs]
+    cols += [Column(f"u.{n}", units.get(n, "")) for n in inputs]
+    cols += [Column(f"e.{n}", units.get(n, "")) for n in outputs]
+    cols += [Column(f"quality.{n}") for n in outputs]
+    return cols
+
+
+def telemetry_row(
+    record: Mapping[str, Any], outputs: Sequence[str], inputs: Sequence[str]
+) -> list[Any]:
+    """One row of :func:`telemetry_columns` from a telemetry record (missing: empty)."""
+    y, ysp, u, e, q = (
+        record.get(k) or {} for k in ("y", "ysp", "u", "prediction_error", "quality")
+    )
+    return (
+        [record.get("time"), record.get("seq"), record.get("mode")]
+        + [y.get(n) for n in outputs]
+        + [ysp.get(n) for n in outputs]
+        + [u.get(n) for n in inputs]
+        + [e.get(n) for n in outputs]
+        + [q.get(n, "") for n in outputs]
+    )
+
+
+class DataFileWriter:
+    """Append rows to a data file as they come (a recording that may be cut off).
+
+    The format line, the metadata and the header are written when the file is opened;
+    each :meth:`append` writes one row and the file is flushed every ``flush_every`` rows
+    and on :meth:`close`. A file cut off mid-recording is still a valid data file up to
+    its last complete row.
+
+    Parameters
+    ----------
+    path : str or Path
+    columns : list of Column
+    meta : Mapping[str, str], optional
+    flush_every : int
+    """
+
+    def __init__(
+        self,
+        path: str | Path,
+        columns: list[Column],
+        meta: Mapping[str, str] | None = None,
+        *,
+        flush_every: int = 50,
+    ) -> None:
+        head = io.StringIO()
+        write_datafile(head, DataFile(columns, [], dict(meta or {})))
+        self.path = Path(path)
+        self.columns = columns
+        self._flags = [c.text for c in columns]
+        self._flush_every = max(1, flush_every)
+        self._file: TextIO = self.path.open("w", encoding="utf-8", newline="")
+        self._file.write(head.getvalue())
+        self._file.flush()
+        self._writer = csv.writer(self._file, lineterminator="\n")
+        self.rows = 0
+
+    def append(self, row: Sequence[Any]) -> None:
+        """Write one row (values in column order)."""
+        self._writer.writerow([_cell(v, t) for v, t in zip(row, self._flags, strict=True)])
+        self.rows += 1
+        if self.rows % self._flush_every == 0:
+            self._file.flush()
+
+    def close(self) -> None:
+        """Flush and close (idempotent)."""
+        if not self._file.closed:
+            self._file.flush()
+            self._file.close()

@@ -42,7 +42,7 @@ __all__ = ["LATENCY_BUCKETS_S", "GatewayMetrics", "MetricsServer", "compose", "p
 LATENCY_BUCKETS_S = (0.0005, 0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0)
 """Upper bounds (s) of the cycle latency histogram."""
 
-_MODES = ("MONITOR", "MANUAL", "AUTO", "HOLD")
+_MODES = ("MONITOR", "MANUAL", "AUTO", "HOLD", "TEST")
 
 
 def parse_listen(text: str) -> tuple[str, int]:

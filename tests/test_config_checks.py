@@ -297,8 +297,8 @@ CASES = [
         ERROR,
         [
             (
-                "mode.codes: MONITOR = 0, MANUAL = 1, AUTO = 70000, HOLD = 3 do not fit the "
-                "uint16 mode.modbus (needs raw 0..70000; a uint16 holds 0..65535)"
+                "mode.codes: MONITOR = 0, MANUAL = 1, AUTO = 70000, HOLD = 3, TEST = 4 do not fit "
+                "the uint16 mode.modbus (needs raw 0..70000; a uint16 holds 0..65535)"
             )
         ],
         id="mode_code_70000",
@@ -309,8 +309,9 @@ CASES = [
         ERROR,
         [
             (
-                "mode.codes: MONITOR = 0, MANUAL = 1, AUTO = 2, HOLD = 3 do not fit the uint16 "
-                "mode.modbus (needs raw 0..1 with scale 3, offset 0: not whole numbers)"
+                "mode.codes: MONITOR = 0, MANUAL = 1, AUTO = 2, HOLD = 3, TEST = 4 do not fit "
+                "the uint16 mode.modbus (needs raw 0..1.33333 with scale 3, offset 0: not whole "
+                "numbers)"
             )
         ],
         id="mode_code_fraction_scale",

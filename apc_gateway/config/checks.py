@@ -212,6 +212,12 @@ def _sensor_checks(cfg: LoopConfig, i: int) -> list[str]:
 def _controller(cfg: LoopConfig) -> list[str]:
     c, a = cfg.controller, cfg.controller.adaptation
     out: list[str] = []
+    if c.prior is None:
+        out.append(
+            "controller.prior: none yet: 'apc-gateway run' refuses the loop until "
+            "'apc-gateway steptest' and 'apc-gateway identify --write' give it one "
+            "(docs/commissioning.md)"
+        )
     try:
         rho, _, status, rcond = prior_analysis(cfg)
     except (ControlError, np.linalg.LinAlgError):

@@ -267,6 +267,8 @@ def prior_analysis(cfg: LoopConfig) -> tuple[float, float, LawStatus, float]:
         Its reciprocal condition number.
     """
     c = cfg.controller
+    if c.prior is None:
+        raise ControlError("the loop file has no [controller.prior]")
     A, B = np.array(c.prior.A, dtype=float), np.array(c.prior.B, dtype=float)
     model = ArxModel(A, B)
     rho = float(np.max(np.abs(model.poles()), initial=0.0))
@@ -284,6 +286,8 @@ def prior_analysis(cfg: LoopConfig) -> tuple[float, float, LawStatus, float]:
 
 def _prior_problems(cfg: LoopConfig) -> list[str]:
     c = cfg.controller
+    if c.prior is None:
+        return []
     for key in ("A", "B"):
         arr = np.array(getattr(c.prior, key), dtype=float)
         big = np.argwhere(np.abs(arr) > MAX_COEFFICIENT)

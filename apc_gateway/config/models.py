@@ -299,13 +299,17 @@ class ModeConfig(_Model):
     modbus: Register | None = None
     node: NodeId | None = None
     codes: dict[
-        Literal["MONITOR", "MANUAL", "AUTO", "HOLD"], Annotated[int, Field(ge=0, le=2**32 - 1)]
+        Literal["MONITOR", "MANUAL", "AUTO", "HOLD", "TEST"],
+        Annotated[int, Field(ge=0, le=2**32 - 1)],
     ] = {
         "MONITOR": 0,
         "MANUAL": 1,
         "AUTO": 2,
         "HOLD": 3,
+        "TEST": 4,
     }
+    """Register code of each mode. TEST (a step test drives the outputs, granted only to
+    ``apc-gateway steptest``) may be left out: it gets 4, or the next free code."""
     initial: Literal["MONITOR", "MANUAL", "AUTO", "HOLD"] = "MONITOR"
     bad_cycles_to_hold: Annotated[int, Field(ge=1, le=1000)] = 3
     bumpless_cycles: Annotated[int, Field(ge=1, le=100_000)] = 10
@@ -315,10 +319,13 @@ class ModeConfig(_Model):
     @field_validator("codes")
     @classmethod
     def _codes(cls, v: dict[str, int]) -> dict[str, int]:
-        if set(v) != {"MONITOR", "MANUAL", "AUTO", "HOLD"}:
+        if set(v) - {"TEST"} != {"MONITOR", "MANUAL", "AUTO", "HOLD"}:
             raise ValueError("must give a code for each of MONITOR, MANUAL, AUTO, HOLD")
-        if len(set(v.values())) != 4:
-            raise ValueError("the four mode codes must differ")
+        if len(set(v.values())) != len(v):
+            raise ValueError("the mode codes must differ")
+        if "TEST" not in v:
+            taken = set(v.values())
+            v = {**v, "TEST": 4 if 4 not in taken else max(taken) + 1}
         return v
 
     @field_validator("initial")
@@ -416,7 +423,10 @@ class ControllerConfig(_Model):
     """Share of each input's range (at each end) and rate step the constraint-aware
     driver keeps free."""
     driver: DriverConfig | Annotated[list[DriverConfig], Field(min_length=1, max_length=64)]
-    prior: PriorModel
+    prior: PriorModel | None = None
+    """The plant model the controller starts from. A new loop has none yet: ``apc-gateway
+    steptest`` and ``apc-gateway identify --write`` make it; ``run`` refuses a loop without
+    one (``docs/commissioning.md``)."""
     adaptation: AdaptationConfig = AdaptationConfig()
 
 
@@ -431,11 +441,12 @@ class CommandsConfig(_Model):
     """Operator commands over Zenoh (``apc/<site>/<loop>/cmd/...``); off by default."""
 
     enabled: bool = False
-    allowed_modes: list[Literal["MONITOR", "MANUAL", "AUTO", "HOLD"]] = [
+    allowed_modes: list[Literal["MONITOR", "MANUAL", "AUTO", "HOLD", "TEST"]] = [
         "MONITOR",
         "MANUAL",
         "AUTO",
         "HOLD",
+        "TEST",
     ]
 
 
@@ -508,8 +519,9 @@ class LoopConfig(_Model):
             )
         r, s = len(self.outputs), len(self.inputs)
         c = self.controller
-        check_prior_shape(c.prior.A, (c.n, r, r), "controller.prior.A", "n", "output")
-        check_prior_shape(c.prior.B, (c.m, r, s), "controller.prior.B", "m", "input")
+        if c.prior is not None:
+            check_prior_shape(c.prior.A, (c.n, r, r), "controller.prior.A", "n", "output")
+            check_prior_shape(c.prior.B, (c.m, r, s), "controller.prior.B", "m", "input")
         if isinstance(c.driver, list) and len(c.driver) != r:
             raise ValueError(f"controller.driver: give one driver or {r} (one per output)")
         thr = c.adaptation.reset_threshold

@@ -49,7 +49,7 @@ def add_console_parsers(sub: Any) -> None:
         "verb",
         metavar="COMMAND",
         choices=("mode", "setpoint", "ack", "reset-covariance"),
-        help="mode AUTO|MANUAL|HOLD|MONITOR; setpoint NAME VALUE; ack [OUTPUT] "
+        help="mode AUTO|MANUAL|HOLD|MONITOR|TEST; setpoint NAME VALUE; ack [OUTPUT] "
         "(acknowledge latched measurements); reset-covariance",
     )
     cmd.add_argument("args", nargs="*", metavar="ARG")
@@ -106,7 +106,7 @@ class _Exit(Exception):  # noqa: N818 - control flow, carries the exit code
 
 def _command_fields(prog: str, command: str, argv: list[str]) -> tuple[str, dict[str, Any], str]:
     usage = {
-        "mode": "mode AUTO|MANUAL|HOLD|MONITOR",
+        "mode": "mode AUTO|MANUAL|HOLD|MONITOR|TEST",
         "setpoint": "setpoint NAME VALUE",
         "ack": "ack [OUTPUT]",
         "reset-covariance": "reset-covariance",
@@ -117,8 +117,10 @@ def _command_fields(prog: str, command: str, argv: list[str]) -> tuple[str, dict
         raise _Exit(_fail(prog, f"usage: cmd SITE/LOOP {usage}"))
     if command == "mode":
         mode = argv[0].upper()
-        if mode not in ("AUTO", "MANUAL", "HOLD", "MONITOR"):
-            raise _Exit(_fail(prog, f"mode {argv[0]!r}: expected AUTO, MANUAL, HOLD or MONITOR"))
+        if mode not in ("AUTO", "MANUAL", "HOLD", "MONITOR", "TEST"):
+            raise _Exit(
+                _fail(prog, f"mode {argv[0]!r}: expected AUTO, MANUAL, HOLD, MONITOR or TEST")
+            )
         return "mode", {"mode": mode}, f"mode {mode}"
     if command == "setpoint":
         try:

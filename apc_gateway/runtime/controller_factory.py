@@ -51,6 +51,8 @@ def build_controller(config: LoopConfig, y0: np.ndarray, u0: np.ndarray) -> Mimo
     Times in the config are plant seconds; the controller's sample time is ``period_s``.
     """
     c = config.controller
+    if c.prior is None:
+        raise ValueError(f"{config.name}: the loop file has no [controller.prior]")
     T = config.period_s
     r = len(config.outputs)
     drivers = c.driver if isinstance(c.driver, list) else [c.driver] * r

@@ -44,6 +44,7 @@ from .plan import SignalPlan
 from .reporting import snapshot, telemetry_record
 from .schedule import PeriodicSchedule
 from .setpoints import Setpoints
+from .test_mode import TestMode, TestProgramme
 
 __all__ = ["ControlLoop", "LoopStatus"]
 
@@ -97,6 +98,9 @@ class ControlLoop:
     phase : float
         Delay of the first deadline as a fraction of the period, in ``[0, 1)``, so that
         many loops in one process spread their requests over the period.
+    test : TestProgramme, optional
+        A step test: TEST can then be granted (:mod:`apc_gateway.runtime.test_mode`).
+        Without one TEST is refused.
     """
 
     def __init__(
@@ -110,6 +114,7 @@ class ControlLoop:
         state_path: Path | None = None,
         on_cycle: Callable[[LoopStatus], None] | None = None,
         phase: float = 0.0,
+        test: TestProgramme | None = None,
     ) -> None:
         if not (math.isfinite(speed) and speed > 0):
             raise ValueError(f"speed must be > 0, got {speed!r}")
@@ -158,6 +163,15 @@ class ControlLoop:
         self.commands: CommandInbox | None = (
             CommandInbox.for_loop(config, self.event) if config.telemetry.commands.enabled else None
         )
+        self.test: TestMode | None = None
+        if test is not None:
+            self.test = TestMode(test, self._u_ranges, self._rate_steps, self.event)
+            self.modes.gates[Mode.TEST] = self.test.refusal
+        if config.controller.prior is None:
+            self.modes.gates[Mode.AUTO] = lambda: (
+                "the loop file has no [controller.prior] (apc-gateway steptest, then "
+                "apc-gateway identify --write)"
+            )
 
     @property
     def state_path(self) -> Path | None:
@@ -218,6 +232,26 @@ class ControlLoop:
         )
         if mode == Mode.AUTO and self.controller is not None:
             self.controller.begin_bumpless_transfer(self.config.mode.bumpless_cycles)
+        if self.test is not None:
+            if old == Mode.TEST:
+                self.test.left(mode, reason)
+            if mode == Mode.TEST:
+                self.test.entered()
+
+    def leave_test(self, reason: str, *, who: str = "gateway") -> bool:
+        """Leave TEST for MANUAL now (the inputs then return to their values before it).
+
+        Returns
+        -------
+        bool
+            Whether the loop was in TEST.
+        """
+        if self.status.mode != Mode.TEST:
+            return False
+        self.modes.mode = Mode.MANUAL
+        self._set_mode(Mode.MANUAL, reason, planned=True, who=who)
+        self.mode_register.assert_next = True
+        return True
 
     # --------------------------------------------------------------- the loop
     async def run(self, stop: asyncio.Event) -> None:
@@ -570,6 +604,16 @@ class ControlLoop:
             back = min(since, len(self._u_recent))
             if back:
                 self._hold_from = self._u_recent[-back].copy()
+        test = self.test
+        if test is not None:
+            test.programme.observe(y, u_now, not bad.any())
+            if mode == Mode.TEST and bad.any():
+                test.hold(
+                    "bad measurement: "
+                    + ", ".join(
+                        n for n, b in zip(self.plan.outputs, bad.tolist(), strict=True) if b
+                    )
+                )
         if bad.any():  # no step and no adaptation on bad data; the last output is held
             if applied is not None and not self.measurements.any_frozen():
                 self._coast(y, bad, u_now)
@@ -579,7 +623,16 @@ class ControlLoop:
                 u = self._hold_value()
                 self._stage(writes, u)
                 return u
-            return None
+            return self._restore(writes, u_now)
+        if mode == Mode.TEST and test is not None:
+            return self._test_step(test, y, u_now, writes)
+        if self.config.controller.prior is None:  # no model: nothing to control or track
+            if mode == Mode.MONITOR and applied is not None:
+                self.status.u = dict(zip(self.plan.inputs, applied.tolist(), strict=True))
+            restored = self._restore(writes, u_now)
+            if restored is None and mode == Mode.MANUAL:
+                self.status.u = dict(zip(self.plan.inputs, u_now.tolist(), strict=True))
+            return restored
         ctrl = self._ensure_controller(y, u_now)
         if self.limits.changed:
             ctrl.set_operating_limits(self.limits.low, self.limits.high)
@@ -602,6 +655,9 @@ class ControlLoop:
                     if applied is not None:  # show what the plant has (read-back)
                         self.status.u = dict(zip(self.plan.inputs, applied.tolist(), strict=True))
                     u = None
+                restored = self._restore(writes, u_now)
+                if restored is not None:
+                    u = restored
         except ControlError as exc:  # cannot happen with validated data; never write from it
             self.faults.raise_("controller", f"controller refused the sample: {exc}")
             self._gap = True
@@ -615,6 +671,38 @@ class ControlLoop:
                 {"cause": ev.cause, "value": ev.value, "sample": ev.sample},
             )
         if u is not None:
+            self.status.u = dict(zip(self.plan.inputs, u.tolist(), strict=True))
+        return u
+
+    def _test_step(
+        self, test: TestMode, y: np.ndarray, u_now: np.ndarray, writes: dict[str, float]
+    ) -> np.ndarray | None:
+        """A good cycle in TEST: the programme's inputs, guarded; its end goes to MANUAL."""
+        test.resumed()
+        if self.controller is not None or self.config.controller.prior is not None:
+            ctrl = self._ensure_controller(y, u_now)
+            try:  # keeps the model check's prediction in step with the plant
+                ctrl.track(y, u_now, adapt=False)
+            except ControlError:
+                self._gap = True
+        cmd = test.programme.step(y, u_now)
+        if cmd.done is not None:
+            self.modes.mode = Mode.MANUAL
+            self._set_mode(Mode.MANUAL, cmd.done)
+            self.mode_register.assert_next = True
+            return self._restore(writes, u_now)
+        u = test.guard(cmd.u, self._u_last if self._u_last is not None else u_now)
+        self._stage(writes, u)
+        self.status.u = dict(zip(self.plan.inputs, u.tolist(), strict=True))
+        return u
+
+    def _restore(self, writes: dict[str, float], u_now: np.ndarray) -> np.ndarray | None:
+        """After a step test: the next step back to the inputs before it (MANUAL, MONITOR)."""
+        if self.test is None or self.status.mode not in (Mode.MANUAL, Mode.MONITOR):
+            return None
+        u = self.test.restore_step(self._u_last if self._u_last is not None else u_now)
+        if u is not None:
+            self._stage(writes, u)
             self.status.u = dict(zip(self.plan.inputs, u.tolist(), strict=True))
         return u
 
@@ -662,6 +750,12 @@ class ControlLoop:
             writes.update(
                 {i.name: i.shutdown for i in self.config.inputs if i.shutdown is not None}
             )
+        if self.test is not None:  # a step test: one step back towards the inputs before it
+            if self.status.mode == Mode.TEST:
+                self.test.left(Mode.MANUAL, "gateway stopping")
+            u = self.test.restore_step(self._u_last)
+            if u is not None:
+                self._stage(writes, u)
         on_stop = self.config.mode.on_stop
         if self.plan.mode is not None and on_stop != "keep":
             writes[self.plan.mode] = float(self.mode_register.codes[Mode[on_stop]])

@@ -33,6 +33,8 @@ def prior_step_responses(config: LoopConfig, samples: int) -> np.ndarray:
     explosive prior) become 0: they must not make a frozen check fire.
     """
     c = config.controller
+    if c.prior is None:  # no model yet (a loop being commissioned): no motion rule
+        return np.zeros((samples, len(config.outputs), len(config.inputs)))
     A, B = np.asarray(c.prior.A, dtype=float), np.asarray(c.prior.B, dtype=float)
     n, r, s = A.shape[0], A.shape[1], B.shape[2]
     y = np.zeros((samples + n, r, s))

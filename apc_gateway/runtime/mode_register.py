@@ -12,8 +12,8 @@ written) follows one documented rule, never silently:
   writes its mode back (a restarted PLC may have lost it);
 * a request for a mode that gives the gateway *less* authority (MONITOR, MANUAL, HOLD)
   is honoured (an operator who took over during the loss keeps control);
-* a request for AUTO is refused with an event: the operator confirms AUTO by writing it
-  again once the link is back;
+* a request for AUTO (or TEST) is refused with an event: the operator confirms it by
+  writing it again once the link is back;
 * a value that is not a mode code is refused with an event and overwritten.
 """
 
@@ -134,14 +134,15 @@ class ModeRegister:
                 },
             )
             return None, ""
-        if requested == Mode.AUTO and machine.mode != Mode.AUTO:
+        if requested in (Mode.AUTO, Mode.TEST) and machine.mode != requested:
             self._event(
                 "mode_request_refused",
                 "warning",
-                "AUTO was written during the communication loss: not taken; write AUTO "
-                f"again now that the link is back (mode stays {machine.mode.name})",
+                f"{requested.name} was written during the communication loss: not taken; "
+                f"write {requested.name} again now that the link is back (mode stays "
+                f"{machine.mode.name})",
                 {
-                    "requested": "AUTO",
+                    "requested": requested.name,
                     "during_outage": True,
                     "current": machine.mode.name,
                     "who": "PLC register",

@@ -72,7 +72,7 @@ EVENT_SCHEMA: Final = "apc-gateway/event/1"
 KEY_PREFIX: Final = "apc"
 """First chunk of every key expression."""
 
-MODES: Final = ("MONITOR", "MANUAL", "AUTO", "HOLD")
+MODES: Final = ("MONITOR", "MANUAL", "AUTO", "HOLD", "TEST")
 """Operating modes of a loop, as they appear in telemetry."""
 
 QUALITIES: Final = ("GOOD", "UNCERTAIN", "BAD")

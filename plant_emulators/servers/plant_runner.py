@@ -14,9 +14,10 @@ One `PlantRunner` is shared by every protocol server of an emulator. It
 - runs the PLC-style heartbeat watchdog (docs/plc-interface.md): once the heartbeat has
   been written the first time, the watchdog is armed; the gateway's commands are taken
   only while the heartbeat changes within ``heartbeat_timeout`` wall seconds *and* the
-  mode register says the gateway drives the outputs (AUTO or HOLD). A stale heartbeat in
-  AUTO or HOLD applies the safe output and sets ``fallback_active``, until the heartbeat
-  changes again or the mode register hands the outputs to the HMI (MONITOR, MANUAL).
+  mode register says the gateway drives the outputs (AUTO, HOLD or TEST). A stale
+  heartbeat in AUTO, HOLD or TEST applies the safe output and sets ``fallback_active``,
+  until the heartbeat changes again or the mode register hands the outputs to the HMI
+  (MONITOR, MANUAL).
 - applies the injected faults (`faults.FaultSet`) to the published values and tells the
   servers which communication faults are in force.
 
@@ -459,9 +460,9 @@ class PlantRunner:
         self._values["heartbeat"] = value
 
     def _gateway_drives(self) -> bool:
-        """Whether the mode register hands the outputs to the gateway (AUTO or HOLD)."""
+        """Whether the mode register hands the outputs to the gateway (AUTO, HOLD, TEST)."""
         modes = [self._values[s.name] for s in self.signal_map.by_role(Role.MODE_REQUEST)]
-        return any(m in (Mode.AUTO, Mode.HOLD) for m in modes)
+        return any(m in (Mode.AUTO, Mode.HOLD, Mode.TEST) for m in modes)
 
     def _check_heartbeat(self, now: float) -> None:
         stale = (
@@ -473,7 +474,7 @@ class PlantRunner:
             self._fallback = True
             self._alarm_latched = True
             _log.error(
-                "heartbeat unchanged for %.3g s in AUTO/HOLD: safe output %s applied",
+                "heartbeat unchanged for %.3g s in AUTO/HOLD/TEST: safe output %s applied",
                 now - self._hb_last_change,
                 dict(zip(self._commands, self.safe_output.tolist(), strict=True)),
             )

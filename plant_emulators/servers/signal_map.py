@@ -149,6 +149,9 @@ class Mode(enum.IntEnum):
     """The controller drives the plant towards the setpoints."""
     HOLD = 3
     """The configured safe output is applied."""
+    TEST = 4
+    """A step test (``apc-gateway steptest``) drives the plant: like AUTO, the gateway's
+    commands apply while its heartbeat lives."""
 
 
 class StatusBit(enum.IntFlag):

@@ -99,6 +99,7 @@ def _tank_file(tmp_path: Path, modbus: int, extra: str = "") -> Path:
 
 def _auto_then_sigterm(gw: subprocess.Popen[str], control: int) -> dict:
     """Put the loop in AUTO, let it pump, SIGTERM it; return the values before the stop."""
+
     def status() -> dict:
         return _control(control, {"status": True})["status"]
 

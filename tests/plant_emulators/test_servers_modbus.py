@@ -130,7 +130,7 @@ async def test_refused_writes_use_modbus_exception_codes(tank) -> None:
     # out of range, NaN, infinite: ILLEGAL_DATA_VALUE, the plant keeps its input
     for bad in (10.5, -1.0, math.nan, math.inf):
         assert exc_code(await plc.write("v1", bad)) == ILLEGAL_VALUE
-    assert exc_code(await plc.write("mode_request", 4)) == ILLEGAL_VALUE
+    assert exc_code(await plc.write("mode_request", 5)) == ILLEGAL_VALUE
     assert await plc.read("v1") == 2.5
     await asyncio.sleep(0.02)
     assert await plc.read("v1_applied") == 2.5

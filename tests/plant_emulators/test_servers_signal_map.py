@@ -43,7 +43,7 @@ def test_layout_rules(plant: str) -> None:
     assert (sm["plant_time"].address, sm["plant_time"].dtype) == (2, DataType.FLOAT32)
     assert (sm["mode_request"].table, sm["mode_request"].address) == (Table.HOLDING_REGISTER, 100)
     assert (sm["heartbeat"].address, sm["heartbeat"].dtype) == (101, DataType.UINT16)
-    assert sm["mode_request"].high == max(Mode) == 3
+    assert sm["mode_request"].high == max(Mode) == 4
     # every command has an applied-command readback, every measurement a setpoint
     cmds = [s.name for s in sm.by_role(Role.COMMAND)]
     assert [s.name for s in sm.by_role(Role.APPLIED_COMMAND)] == [f"{c}_applied" for c in cmds]
@@ -89,7 +89,7 @@ def test_validate() -> None:
         with pytest.raises(SignalValueError):
             sm["v1"].validate(bad)
     assert sm["mode_request"].validate(2.0) == 2
-    for bad in (4, -1, 1.5):
+    for bad in (5, -1, 1.5):
         with pytest.raises(SignalValueError):
             sm["mode_request"].validate(bad)
     assert sm["alarm_reset"].validate(1) is True
@@ -102,7 +102,7 @@ def test_to_dict_is_json_and_complete(plant: str) -> None:
     sm = MAPS[plant]
     d = json.loads(json.dumps(sm.to_dict(), allow_nan=False))
     assert d["modbus"]["float32_word_order"] == "big"
-    assert d["mode_enum"] == {"MONITOR": 0, "MANUAL": 1, "AUTO": 2, "HOLD": 3}
+    assert d["mode_enum"] == {"MONITOR": 0, "MANUAL": 1, "AUTO": 2, "HOLD": 3, "TEST": 4}
     assert [b["name"] for b in d["status_bits"]][:8] == [
         "fallback_active",
         "heartbeat_armed",
