@@ -5,6 +5,7 @@ Examples::
     plant-emulator quadtank --modbus 127.0.0.1:5020 --speed 20
     plant-emulator drone --opcua opc.tcp://127.0.0.1:4840/apc/drone --control 127.0.0.1:5021
     plant-emulator quadtank --print-map --json
+    plant-emulator arx --model mixer.toml --modbus 127.0.0.1:5022 --noise 0.01
 
 When every server listens, one line goes to stdout::
 
@@ -158,6 +159,12 @@ def _parser() -> _Parser:
         help="plant seconds per wall second (default 1)",
     )
     p.add_argument(
+        "--model",
+        type=Path,
+        metavar="MODEL.toml",
+        help="arx: the ARX model file (outputs, inputs, A, B, operating point, noise_std)",
+    )
+    p.add_argument(
         "--params",
         metavar="NAME|FILE",
         help="quadruple-tank parameter set (paper, johansson-minus, johansson-plus) "
@@ -166,9 +173,10 @@ def _parser() -> _Parser:
     p.add_argument(
         "--noise",
         type=_non_negative,
-        default=0.0,
+        default=None,
         metavar="STD",
-        help="gaussian sensor noise on the measurements, in their unit",
+        help="gaussian sensor noise on the measurements, in their unit (default 0; arx: "
+        "the model file's noise_std)",
     )
     p.add_argument("--seed", type=int, metavar="N", help="seed of the noise generator")
     p.add_argument(
@@ -328,10 +336,14 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     if args.params is not None and args.plant != "quadtank":
         return usage_error("argument --params: only the quadtank has parameter sets")
+    if (args.model is not None) != (args.plant == "arx"):
+        return usage_error("argument --model: the arx plant needs one, the others take none")
     try:
-        plant = make_plant(args.plant, args.params)
+        plant = make_plant(args.plant, args.model if args.plant == "arx" else args.params)
     except (ModelError, ValueError) as exc:
-        return usage_error(f"argument --params: {exc}")
+        return usage_error(f"argument {'--model' if args.plant == 'arx' else '--params'}: {exc}")
+    if args.noise is None:
+        args.noise = getattr(getattr(plant, "spec", None), "noise_std", 0.0)
     if args.print_map:
         try:
             _print_map(plant, args.json)

@@ -20,9 +20,9 @@ from pathlib import Path
 from typing import Any
 
 from apc_gateway.config.models import LoopConfig
-from apc_gateway.datafile import DataFile, telemetry_columns, telemetry_row, write_datafile
+from apc_gateway.datafile import DataFileWriter, telemetry_columns, telemetry_row
 from apc_gateway.fieldbus.base import FieldbusAdapter, FieldbusError, Quality
-from apc_gateway.runtime import ControlLoop, Mode
+from apc_gateway.runtime import Clock, ControlLoop, Mode
 from apc_gateway.telemetry.base import NullSink, TelemetrySink
 
 from .signals import TestSignal
@@ -30,8 +30,8 @@ from .steptest import StepTest
 
 __all__ = ["StepTestError", "StepTestResult", "run_step_test"]
 
-_SAVE_EVERY = 100
-"""Rows between two rewrites of the data file while the test runs."""
+_FLUSH_EVERY = 50
+"""Rows between two flushes of the data file while the test runs."""
 
 
 class StepTestError(RuntimeError):
@@ -120,6 +120,7 @@ async def run_step_test(
     interrupt: asyncio.Event | None = None,
     progress: Callable[[StepTest, ControlLoop], None] | None = None,
     meta: dict[str, str] | None = None,
+    clock: Clock | None = None,
 ) -> StepTestResult:
     """Run one step test on the loop's PLC; write the data file; return what happened.
 
@@ -130,7 +131,7 @@ async def run_step_test(
     limits : list of (float, float)
         Test limits per output.
     out : Path
-        The data file (rewritten as the test goes, complete at the end).
+        The data file (a row per period, flushed as the test goes).
     adapter : FieldbusAdapter
         The loop's adapter (not connected yet).
     sink : TelemetrySink, optional
@@ -148,6 +149,8 @@ async def run_step_test(
         ``progress(test, loop)`` after every cycle (the terminal's live line).
     meta : dict, optional
         Extra ``key: value`` lines for the data file.
+    clock : Clock, optional
+        The loop's clock (tests: a virtual one; the adapter must use the same).
 
     Raises
     ------
@@ -184,15 +187,7 @@ async def run_step_test(
         ),
         **(meta or {}),
     }
-    rows: list[list[Any]] = []
-
-    def save() -> None:
-        info = dict(head)
-        if test.u0 is not None:
-            info["u0"] = ", ".join(
-                f"{n} {v:g}" for n, v in zip(inputs, test.u0.tolist(), strict=True)
-            )
-        write_datafile(out, DataFile(columns, rows, info))
+    writer = DataFileWriter(out, columns, head, flush_every=_FLUSH_EVERY)
 
     t_start = time.monotonic()
     cycles_waiting = 0
@@ -219,9 +214,7 @@ async def run_step_test(
             ),
             "quality": st.quality if st.comm_ok else dict.fromkeys(outputs, Quality.BAD.name),
         }
-        rows.append(telemetry_row(rec, outputs, inputs))
-        if len(rows) % _SAVE_EVERY == 0:
-            save()
+        writer.append(telemetry_row(rec, outputs, inputs))
         if progress is not None:
             progress(test, loop)
         if test.state == "waiting":
@@ -236,13 +229,17 @@ async def run_step_test(
         if interrupt.is_set() and st.mode != Mode.TEST and test.state == "waiting":
             stop.set()
 
-    loop = ControlLoop(cfg, adapter, recorder, speed=speed, on_cycle=on_cycle, test=test)
+    loop = ControlLoop(
+        cfg, adapter, recorder, speed=speed, on_cycle=on_cycle, test=test, clock=clock
+    )
     loop_ref.append(loop)
     loop.modes.gates[Mode.AUTO] = lambda: (
         "apc-gateway steptest does not control: AUTO belongs to apc-gateway run"
     )
-    await loop.run(stop)
-    save()
+    try:
+        await loop.run(stop)
+    finally:
+        writer.close()
     ramp_left = loop.test is not None and loop.test.restore_to is not None
     state = test.state
     reason = test.reason or ("TEST was never granted" if state == "waiting" else "")
@@ -251,9 +248,9 @@ async def run_step_test(
     return StepTestResult(
         state=state,
         reason=reason,
-        rows=len(rows),
+        rows=writer.rows,
         held=test.held,
-        plant_s=len(rows) * cfg.period_s,
+        plant_s=writer.rows * cfg.period_s,
         wall_s=time.monotonic() - t_start,
         u0=[] if test.u0 is None else test.u0.tolist(),
         events=recorder.events,

@@ -65,6 +65,16 @@ class ArxPlant:
         self._meas = y0.copy()
         self.time = 0.0
 
+    def rest(self, u: ArrayLike) -> None:
+        """Put the plant at rest with the inputs ``u`` (shape ``(s,)``) held forever."""
+        ua = np.asarray(u, dtype=float)
+        if ua.shape != (self.s,) or not np.isfinite(ua).all():
+            raise ModelError(f"u must be a finite vector of shape ({self.s},), got {ua!r}")
+        y0 = np.linalg.solve(np.eye(self.r) - self.A.sum(axis=0), self.B.sum(axis=0) @ ua + self.c)
+        self._y = np.tile(y0, (self.A.shape[0], 1))
+        self._u = np.tile(ua, (self.B.shape[0], 1))
+        self._meas = y0.copy()
+
     def outputs(self) -> np.ndarray:
         """Return the last measurement, shape ``(r,)``."""
         return self._meas.copy()

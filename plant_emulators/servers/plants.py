@@ -13,13 +13,22 @@ from pathlib import Path
 
 import numpy as np
 
+from ..models.arx_file import ArxModelSpec, load_arx_model
 from ..models.base import ModelError
 from ..models.drone import DRONE_SAMPLE_TIME, DroneModel
 from ..models.quadtank import QuadTankModel, QuadTankParams, equilibrium, load_params
-from .signal_map import PLANTS, Role, SignalMap, drone_signal_map, quadtank_signal_map
+from .signal_map import (
+    PLANTS,
+    Role,
+    SignalMap,
+    arx_signal_map,
+    drone_signal_map,
+    quadtank_signal_map,
+)
 
 __all__ = [
     "QUADTANK_STEP",
+    "ArxEmulatedPlant",
     "DronePlant",
     "Plant",
     "QuadTankPlant",
@@ -228,6 +237,75 @@ class DronePlant(Plant):
         return word
 
 
+class ArxEmulatedPlant(Plant):
+    """A linear ARX plant from a model file, stepped at its sample time.
+
+    Parameters
+    ----------
+    spec : ArxModelSpec
+        The model (``plant_emulators.models.arx_file``); it starts at rest at its
+        operating point ``(y0, u0)``. Measurement noise is the runner's (``--noise``).
+    """
+
+    name = "arx"
+
+    def __init__(self, spec: ArxModelSpec) -> None:
+        self.spec = spec
+        self.model = spec.plant(noise_std=0.0)
+        self.step = spec.sample_time
+        self.signal_map = arx_signal_map(
+            [(o.name, o.unit, o.low, o.high) for o in spec.outputs],
+            [(i.name, i.unit, i.low, i.high) for i in spec.inputs],
+        )
+        self._lo = np.array([i.low for i in spec.inputs])
+        self._hi = np.array([i.high for i in spec.inputs])
+        self._saturated = np.zeros(len(spec.inputs), dtype=bool)
+
+    def initial_commands(self) -> np.ndarray:
+        """The operating point ``u0``."""
+        return self.spec.u0.copy()
+
+    def initial_setpoints(self) -> np.ndarray:
+        """The operating point ``y0``."""
+        return self.spec.y0.copy()
+
+    def default_safe_output(self) -> np.ndarray:
+        """The operating point ``u0`` (the model knows no safer state)."""
+        return self.spec.u0.copy()
+
+    def advance(self, u: np.ndarray) -> None:
+        """One sample with the inputs ``u`` clamped to their ranges."""
+        clamped = np.clip(u, self._lo, self._hi)
+        self._saturated = clamped != u
+        self.model.step(clamped, self.step)
+
+    def values(self) -> dict[str, float]:
+        """The outputs, by name."""
+        y = self.model.outputs()
+        return {o.name: float(y[i]) for i, o in enumerate(self.spec.outputs)}
+
+    def saturated(self) -> np.ndarray:
+        """Inputs clamped in the last sample."""
+        return self._saturated.copy()
+
+    def plant_bits(self) -> int:
+        """Bits 8-15: saturation of the first eight inputs."""
+        word = 0
+        for i, flag in enumerate(self._saturated[:8]):
+            word |= int(bool(flag)) << (8 + i)
+        return word
+
+    def describe(self) -> dict[str, object]:
+        """Model name, orders and sample time."""
+        return {
+            "plant": self.name,
+            "model": self.spec.name,
+            "n": int(self.spec.A.shape[0]),
+            "m": int(self.spec.B.shape[0]),
+            "step": self.step,
+        }
+
+
 def make_plant(name: str, params: str | Path | QuadTankParams | None = None) -> Plant:
     """Build the adapter of a plant by name.
 
@@ -259,4 +337,10 @@ def make_plant(name: str, params: str | Path | QuadTankParams | None = None) -> 
         if params is not None:
             raise UnsupportedOperationError("the drone has no parameter sets (--params)")
         return DronePlant()
+    if name == "arx":
+        if params is None:
+            raise UnsupportedOperationError("the arx plant needs a model file (--model FILE)")
+        if isinstance(params, QuadTankParams):
+            raise UnsupportedOperationError("the arx plant takes a model file")
+        return ArxEmulatedPlant(load_arx_model(params))
     raise ValueError(f"unknown plant {name!r} (plants: {', '.join(PLANTS)})")

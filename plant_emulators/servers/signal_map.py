@@ -49,11 +49,12 @@ __all__ = [
     "StatusBit",
     "Table",
     "UnknownSignalError",
+    "arx_signal_map",
     "drone_signal_map",
     "quadtank_signal_map",
 ]
 
-PLANTS = ("quadtank", "drone")
+PLANTS = ("quadtank", "drone", "arx")
 """Names of the plants the emulator serves."""
 
 WORD_ORDER = "big"
@@ -503,6 +504,36 @@ def quadtank_signal_map(*, kc: float = 0.5, h_max: float = 20.0, v_max: float = 
             **{7 + i: (f"overflow_h{i}", f"tank {i} at its rim") for i in range(1, 5)},
             12: ("saturated_v1", "v1 clamped to its range"),
             13: ("saturated_v2", "v2 clamped to its range"),
+        },
+    )
+
+
+def arx_signal_map(
+    outputs: Sequence[tuple[str, str, float, float]],
+    inputs: Sequence[tuple[str, str, float, float]],
+) -> SignalMap:
+    """Signal map of a linear ARX plant (``plant-emulator arx --model``).
+
+    Parameters
+    ----------
+    outputs, inputs : sequence of (name, unit, low, high)
+        The model file's signals, in its order: measurements from input register 4, their
+        read-back commands after them; commands from holding register 102, then one
+        setpoint ``<output>_sp`` per output, then the acknowledge register.
+
+    Returns
+    -------
+    SignalMap
+    """
+    return _build(
+        "arx",
+        measurements=[(n, u, lo, hi, f"output {n}") for n, u, lo, hi in outputs],
+        commands=[(n, u, lo, hi, f"input {n}") for n, u, lo, hi in inputs],
+        setpoints=[(f"{n}_sp", u, lo, hi, f"setpoint of {n}") for n, u, lo, hi in outputs],
+        diagnostics=[],
+        plant_bits={
+            8 + i: (f"saturated_{n}", f"{n} clamped to its range")
+            for i, (n, *_) in enumerate(inputs[:8])
         },
     )
 
