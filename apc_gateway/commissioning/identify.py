@@ -73,6 +73,8 @@ class Identified:
     ----------
     A : ndarray, shape (n, r, r)
     B : ndarray, shape (m, r, s)
+    c : ndarray, shape (r,)
+        The constant of the absolute model (the data's operating point; not in the prior).
     n, m : int
     offset : str
     method : str
@@ -100,6 +102,7 @@ class Identified:
 
     A: np.ndarray
     B: np.ndarray
+    c: np.ndarray
     n: int
     m: int
     offset: str
@@ -373,6 +376,7 @@ def identify(
     return Identified(
         A=A,
         B=B,
+        c=np.asarray(c, dtype=float),
         n=n,
         m=m,
         offset=offset,

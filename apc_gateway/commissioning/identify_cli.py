@@ -74,8 +74,10 @@ def model_toml(res: Any, data: Any, cfg: Any, source: str) -> str:
     """An ARX model file (``plant-emulator arx --model``, ``simulate --plant arx:``)."""
     from .loopfile import format_prior
 
-    y0 = data.y[: max(res.n, res.m) + 1].mean(axis=0)
     u0 = data.u[: max(res.n, res.m) + 1].mean(axis=0)
+    r = res.A.shape[1]
+    y0 = np.linalg.solve(np.eye(r) - res.A.sum(axis=0), res.B.sum(axis=0) @ u0 + res.c)
+    noise = float(np.mean(np.std(res.y_val - res.y_sim, axis=0)))
     block = format_prior(res.A, res.B).split("\n", 1)[1]
     outs = "\n".join(
         f'[[outputs]]\nname = "{o.name}"\nunit = "{o.unit}"\n'
@@ -90,7 +92,9 @@ def model_toml(res: Any, data: Any, cfg: Any, source: str) -> str:
     return (
         f"# ARX model identified by apc-gateway identify from {source}\n"
         f"# y(k) - y0 = sum A_i (y(k-i) - y0) + sum B_i (u(k-i) - u0) + noise\n"
-        f'name = "{cfg.name}"\nsample_time_s = {data.period_s!r}\nnoise_std = 0.0\n{block}\n'
+        "# noise_std: the spread of the validation's simulation error\n"
+        f'name = "{cfg.name}"\nsample_time_s = {data.period_s!r}\nnoise_std = {noise:.4g}\n'
+        f"{block}\n"
         f"{outs}\n{ins}"
     )
 
