@@ -186,7 +186,11 @@ def fit_model(
     start = max(n, m)
     Psi = _regression(z, w, n, m, bias)
     target = z[start:]
-    theta, *_ = np.linalg.lstsq(Psi, target, rcond=None)
+    try:
+        with np.errstate(all="ignore"):  # overflow: judged (non-finite) by the caller
+            theta, *_ = np.linalg.lstsq(Psi, target, rcond=None)
+    except (np.linalg.LinAlgError, ValueError):
+        theta = np.full((Psi.shape[1], r), np.nan)
     candidates = [("least squares", theta)]
     current = theta
     for _ in range(4):  # instruments: the outputs the current model simulates
@@ -230,9 +234,12 @@ def simulate(
     Returns
     -------
     ndarray or None
-        The simulated ``y[start:]``, shape ``(N - start, r)``; None if it explodes.
+        The simulated ``y[start:]``, shape ``(N - start, r)``; None if it explodes or a
+        coefficient is not finite.
     """
     Aa, Ba = A, B
+    if not (np.isfinite(A).all() and np.isfinite(B).all() and np.isfinite(c).all()):
+        return None
     model = ArxModel(Aa, Ba, np.asarray(c, dtype=float))
     na, ma = Aa.shape[0], Ba.shape[0]
     k = start - 1
@@ -342,14 +349,22 @@ def identify(
                 f"too short: {N} rows leave {split} to fit and {N - split} to validate "
                 f"n = {nn}, m = {mm}"
             )
-        A, B, c, method = fit_model(y[:split], u[:split], nn, mm, offset)
-        start = split
-        sim = simulate(A, B, c, y, u, start) if np.isfinite(A).all() else None
-        fit = nrmse(y[start:], sim) if sim is not None else np.full(r, -np.inf)
+        with np.errstate(over="ignore", invalid="ignore"):  # judged by finiteness below
+            A, B, c, method = fit_model(y[:split], u[:split], nn, mm, offset)
+            start = split
+            sim = simulate(A, B, c, y, u, start) if np.isfinite(A).all() else None
+            fit = nrmse(y[start:], sim) if sim is not None else np.full(r, -np.inf)
         score = float(np.mean(fit))
         tried.append({"n": nn, "m": mm, "fit": fit.tolist(), "mean_fit": score})
         results.append((score, nn, mm, A, B, c, method, fit))
     finite = [res for res in results if math.isfinite(res[0])]
+    if not finite and not any(
+        np.isfinite(res[3]).all() and np.isfinite(res[4]).all() for res in results
+    ):
+        raise IdentificationError(
+            "the fit has non-finite coefficients (the data's numbers overflow the least "
+            "squares: check the values and their units): nothing written"
+        )
     if not finite:
         raise IdentificationError(
             "no model of these orders can be simulated (it explodes): the data may not "
@@ -361,6 +376,10 @@ def identify(
         key=lambda res: (res[1] + res[2], -res[0]),
     )
     _, n, m, A, B, c, method, fit = chosen
+    if not (np.isfinite(A).all() and np.isfinite(B).all() and np.isfinite(c).all()):
+        raise IdentificationError(
+            f"the fit of n = {n}, m = {m} has non-finite coefficients: nothing written"
+        )
     sim_val = simulate(A, B, c, y, u, split)
     start_est = max(n, m) + 2
     sim_est = simulate(A, B, c, y[:split], u[:split], start_est)

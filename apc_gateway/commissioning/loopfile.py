@@ -90,7 +90,8 @@ def updated_loop_text(
     n, m : int, optional
         New orders (the ``[controller]`` keys are changed only when they differ).
     comment : sequence of str
-        Comment lines for a block that is inserted (an existing block keeps its own).
+        Comment lines above a block that is inserted; an existing block keeps the
+        comments around it and gets them as the inline comment of ``A``.
 
     Returns
     -------
@@ -117,6 +118,8 @@ def updated_loop_text(
     if isinstance(prior, dict):
         prior["A"] = values["A"]
         prior["B"] = values["B"]
+        if comment:  # the comments above the table are the user's; say where A came from
+            prior["A"].comment(" ".join(comment))
         out = tomlkit.dumps(doc)
     else:
         out = _insert_block(tomlkit.dumps(doc), block)
