@@ -169,6 +169,17 @@ def _build_parser() -> argparse.ArgumentParser:
     )
     tail.add_argument("--count", type=_positive_int, help="stop after this many records")
     tail.add_argument("--duration", type=_positive_float, help="stop after this many seconds")
+    tail_fmt = tail.add_mutually_exclusive_group()
+    tail_fmt.add_argument(
+        "--json", action="store_true", help="one JSON object a line (telemetry, events, alive)"
+    )
+    tail_fmt.add_argument(
+        "--csv",
+        action="store_true",
+        help="the telemetry of one loop (--site and --loop) as a data file on stdout "
+        "(docs/datafile.md; like 'record --out -')",
+    )
+    tail.add_argument("--config", metavar="FILE", help="zenoh client configuration (TLS, identity)")
 
     from apc_gateway.console.cli import add_console_parsers
 
@@ -624,19 +635,40 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 def _cmd_tail(args: argparse.Namespace) -> int:
     import asyncio
 
+    if args.csv:
+        from apc_gateway.console.cli import record_to
+
+        if args.site is None or args.loop is None:
+            print("apc-gateway tail: --csv needs --site and --loop (one loop)", file=sys.stderr)
+            return 2
+        args.timeout = None
+        code, stats = record_to("tail", args, args.site, args.loop, sys.stdout, wildcard=False)
+        return code if stats is None else (0 if not stats.missed else 1)
+
     from apc_gateway.telemetry.tail import tail
     from apc_gateway.telemetry.zenoh_sink import ZenohSettings
 
     try:
+        default = [] if args.config else ["tcp/127.0.0.1:7447"]
         settings = ZenohSettings(
-            mode="client", connect=tuple(args.connect or ["tcp/127.0.0.1:7447"]), listen=()
+            mode="client",
+            connect=tuple(args.connect or default),
+            listen=(),
+            config_file=args.config,
         )
     except ValueError as exc:
         print(f"apc-gateway tail: --connect: {exc}", file=sys.stderr)
         return 2
     try:
         return asyncio.run(
-            tail(settings, args.site, args.loop, max_records=args.count, duration=args.duration)
+            tail(
+                settings,
+                args.site,
+                args.loop,
+                max_records=args.count,
+                duration=args.duration,
+                json_lines=args.json,
+            )
         )
     except KeyboardInterrupt:
         return 0
@@ -797,17 +829,18 @@ def main(argv: Sequence[str] | None = None) -> int:
             historian_cli.run_historian if args.command == "historian" else historian_cli.run_export
         )
         return run(args)
-    if args.command in ("steptest", "identify", "record"):
+    if args.command in ("steptest", "identify"):
         from apc_gateway.commissioning import cli as commissioning_cli
 
         return getattr(commissioning_cli, f"run_{args.command}")(args)
-    if args.command in ("cmd", "status", "events"):
+    if args.command in ("cmd", "status", "events", "record"):
         from apc_gateway.console import cli as console_cli
 
         return {
             "cmd": console_cli.run_cmd,
             "status": console_cli.run_status,
             "events": console_cli.run_events,
+            "record": console_cli.run_record,
         }[args.command](args)
     if args.command in commands:
         return commands[args.command](args)

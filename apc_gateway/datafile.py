@@ -283,7 +283,9 @@ class DataFileWriter:
 
     Parameters
     ----------
-    path : str or Path
+    path : str, Path or TextIO
+        A file to create, or an open text stream (e.g. stdout: ``tail --csv``), which
+        :meth:`close` flushes but leaves open.
     columns : list of Column
     meta : Mapping[str, str], optional
     flush_every : int
@@ -291,7 +293,7 @@ class DataFileWriter:
 
     def __init__(
         self,
-        path: str | Path,
+        path: str | Path | TextIO,
         columns: list[Column],
         meta: Mapping[str, str] | None = None,
         *,
@@ -299,11 +301,16 @@ class DataFileWriter:
     ) -> None:
         head = io.StringIO()
         write_datafile(head, DataFile(columns, [], dict(meta or {})))
-        self.path = Path(path)
         self.columns = columns
         self._flags = [c.text for c in columns]
         self._flush_every = max(1, flush_every)
-        self._file: TextIO = self.path.open("w", encoding="utf-8", newline="")
+        self._owned = isinstance(path, str | Path)
+        if isinstance(path, str | Path):
+            self.path: Path | None = Path(path)
+            self._file: TextIO = self.path.open("w", encoding="utf-8", newline="")
+        else:
+            self.path = None
+            self._file = path
         self._file.write(head.getvalue())
         self._file.flush()
         self._writer = csv.writer(self._file, lineterminator="\n")
@@ -317,7 +324,8 @@ class DataFileWriter:
             self._file.flush()
 
     def close(self) -> None:
-        """Flush and close (idempotent)."""
+        """Flush and close (idempotent; a stream is only flushed)."""
         if not self._file.closed:
             self._file.flush()
-            self._file.close()
+            if self._owned:
+                self._file.close()

@@ -1,4 +1,4 @@
-"""The console's subcommands: ``cmd``, ``status`` and ``events`` (argument parsing and exit codes).
+"""The console's subcommands: ``cmd``, ``status``, ``events``, ``record`` (parsing, exit codes).
 
 Exit codes: 0 the command was applied / the state was read; 1 the loop refused the command
 (``command_rejected`` or ``command_not_applied``) or it was accepted but not applied in
@@ -13,7 +13,7 @@ import math
 import sys
 from typing import Any
 
-__all__ = ["add_console_parsers", "run_cmd", "run_events", "run_status"]
+__all__ = ["add_console_parsers", "record_to", "run_cmd", "run_events", "run_record", "run_status"]
 
 
 def _add_fabric_options(p: argparse.ArgumentParser) -> None:
@@ -70,6 +70,28 @@ def add_console_parsers(sub: Any) -> None:
     )
     events.add_argument("--last", type=int, default=50, metavar="N", help="per loop (default 50)")
     _add_fabric_options(events)
+
+    rec = sub.add_parser(
+        "record",
+        help="record a running gateway's telemetry to data files (CSV with units)",
+        description="Subscribe to the telemetry of the loops SITE/LOOP (SITE/* or */*: "
+        "several) and write one data file per loop (docs/datafile.md), the format steptest "
+        "writes and identify reads. Units, period and speed come from the loop's state. "
+        "Stops after --duration wall seconds, --count rows, or SIGINT/SIGTERM.",
+    )
+    rec.add_argument(
+        "target", nargs="?", default="*/*", metavar="SITE/LOOP", help="SITE/LOOP, SITE/* or */*"
+    )
+    rec.add_argument(
+        "--out",
+        required=True,
+        metavar="PATH",
+        help="the data file; with several loops put {site} and {loop} in it "
+        "(rec-{site}-{loop}.csv); .parquet needs the 'parquet' extra (pyarrow)",
+    )
+    rec.add_argument("--duration", type=float, metavar="S", help="stop after S wall seconds")
+    rec.add_argument("--count", type=int, metavar="N", help="stop after N rows (all loops)")
+    _add_fabric_options(rec)
 
 
 def _fail(prog: str, message: str) -> int:
@@ -239,3 +261,88 @@ def run_events(args: argparse.Namespace) -> int:
         for event in events:
             print(format_event(event))
     return 0
+
+
+def record_to(
+    prog: str,
+    args: argparse.Namespace,
+    site: str | None,
+    loop: str | None,
+    out: Any,
+    *,
+    wildcard: bool,
+) -> tuple[int, Any]:
+    """Run a recording for ``record`` and ``tail --csv``: (exit code, stats or None)."""
+    import signal as _signal
+    import threading
+
+    from .record import RecordError, Recording, check_out
+
+    if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
+        return _fail(prog, f"--duration {args.duration:g}: must be a number of seconds > 0"), None
+    if args.count is not None and args.count < 1:
+        return _fail(prog, f"--count {args.count}: must be >= 1"), None
+    try:
+        if isinstance(out, str):
+            check_out(out, wildcard)
+        console = _open(prog, args)
+    except RecordError as exc:
+        return _fail(prog, str(exc)), None
+    except _Exit as e:
+        return e.code, None
+    stop = threading.Event()
+    previous = {}
+    if threading.current_thread() is threading.main_thread():
+        for sig in (_signal.SIGINT, _signal.SIGTERM):
+            previous[sig] = _signal.signal(sig, lambda *_: stop.set())
+    try:
+        timeout = _timeout(args, 2.0) or 2.0
+        recording = Recording(console.fabric, site, loop, out, state_timeout=timeout)
+        stats = recording.run(duration=args.duration, count=args.count, stop=stop)
+    except RecordError as exc:
+        return _fail(prog, str(exc)), None
+    except OSError as exc:
+        return _fail(prog, f"cannot write: {exc}"), None
+    finally:
+        console.close()
+        for sig, handler in previous.items():
+            _signal.signal(sig, handler)
+    return 0, stats
+
+
+def run_record(args: argparse.Namespace) -> int:
+    """``apc-gateway record [SITE/LOOP] --out PATH [--duration S] [--count N]``."""
+    from .client import parse_target
+
+    try:
+        target = parse_target(args.target, wildcard=True)
+    except ValueError as exc:
+        return _fail("record", str(exc))
+    wildcard = target.site is None or target.loop is None
+    code, stats = record_to("record", args, target.site, target.loop, args.out, wildcard=wildcard)
+    if stats is None:
+        return code
+    if args.json:
+        print(
+            json.dumps(
+                {
+                    "wall_s": stats.wall_s,
+                    "malformed": stats.malformed,
+                    "loops": {
+                        k: {**vars(r), "path": str(r.path) if r.path else None}
+                        for k, r in stats.loops.items()
+                    },
+                }
+            )
+        )
+    else:
+        if not stats.loops:
+            print(f"record: no telemetry from {target} in {stats.wall_s:.1f} s", file=sys.stderr)
+        for key, r in stats.loops.items():
+            seqs = "" if r.first_seq is None else f", seq {r.first_seq}..{r.last_seq}"
+            lost = f", {r.missed} missed" if r.missed else ", no gap"
+            again = f", {r.restarts} gateway restarts" if r.restarts else ""
+            print(f"{key}: {r.rows} rows to {r.path}{seqs}{lost}{again}")
+    if not stats.loops:
+        return 1
+    return 1 if stats.missed or stats.malformed else 0

@@ -7,7 +7,10 @@ One line per record (shortened here)::
     14:03:09.001  plant1/tanks  ALIVE  (alive: plant1/tanks)
 
 Events are highlighted (colour on a terminal, ``***`` otherwise); a gap in a stream's
-``seq`` is shown as ``[n missed]``. Samples arrive on zenoh threads and are handed to
+``seq`` is shown as ``[n missed]``. With ``json_lines`` (``tail --json``) every record is
+printed as it came, one JSON object a line, with ``stream`` (``telemetry``, ``events``,
+``alive``) and ``missed`` added, for scripts. ``tail --csv`` is a recording to stdout
+(:mod:`apc_gateway.console.record`). Samples arrive on zenoh threads and are handed to
 the asyncio loop with ``loop.call_soon_threadsafe``; parsing and printing happen there.
 
 For the command line: ``return asyncio.run(tail(...))`` (an exit status); settings from
@@ -143,6 +146,7 @@ async def tail(
     max_records: int | None = None,
     duration: float | None = None,
     colour: bool | None = None,
+    json_lines: bool = False,
 ) -> int:
     """Print live telemetry and events of ``apc/<site or *>/<loop or *>``.
 
@@ -161,6 +165,8 @@ async def tail(
         Stop after this many seconds.
     colour : bool, optional
         ANSI colours for events; default: whether `out` is a terminal.
+    json_lines : bool
+        One JSON object a line (the record with ``stream`` and ``missed``) instead of text.
 
     Returns
     -------
@@ -218,7 +224,8 @@ async def tail(
     deadline = None if duration is None else aloop.time() + duration
     try:
         tkey, ekey, _ = listener.key_exprs
-        emit(f"# tail {tkey} {ekey} ({settings.describe()})")
+        if not json_lines:
+            emit(f"# tail {tkey} {ekey} ({settings.describe()})")
         while max_records is None or printed < max_records:
             timeout = None if deadline is None else deadline - aloop.time()
             if timeout is not None and timeout <= 0:
@@ -230,7 +237,10 @@ async def tail(
             if item[0] == "alive":
                 _, s, lp, alive = item
                 (alive_set.add if alive else alive_set.discard)(f"{s}/{lp}")
-                emit(format_alive(s, lp, alive, time.time(), alive_set))
+                if json_lines:
+                    emit(json.dumps({"stream": "alive", "site": s, "loop": lp, "alive": alive}))
+                else:
+                    emit(format_alive(s, lp, alive, time.time(), alive_set))
                 continue
             _, stream, s, lp, payload = item
             try:
@@ -238,7 +248,10 @@ async def tail(
                 if not isinstance(record, dict):
                     raise ValueError("not a JSON object")
             except (ValueError, UnicodeDecodeError) as exc:
-                emit(f"?? malformed {stream} sample from {s}/{lp}: {exc}")
+                if json_lines:
+                    print(f"malformed {stream} sample from {s}/{lp}: {exc}", file=sys.stderr)
+                else:
+                    emit(f"?? malformed {stream} sample from {s}/{lp}: {exc}")
                 continue
             missed = 0
             seq = record.get("seq")
@@ -248,13 +261,16 @@ async def tail(
                 if previous is not None and seq > previous + 1:
                     missed = seq - previous - 1
                 last_seq[key] = seq
-            if stream == "events":
+            if json_lines:
+                emit(json.dumps({"stream": stream, "missed": missed, **record}))
+            elif stream == "events":
                 emit(format_event(record, missed, colour=colour))
             else:
                 emit(format_telemetry(record, missed))
             printed += 1
         if overflow:
-            emit(f"# {overflow} samples dropped: printing could not keep up")
+            note = f"# {overflow} samples dropped: printing could not keep up"
+            print(note, file=sys.stderr) if json_lines else emit(note)
     finally:
         listener.close()
     return 0
