@@ -106,8 +106,35 @@ async def test_tail_json_and_csv_and_record_errors(capsys, tmp_path):
             assert code == 0, err
             head = out.splitlines()
             assert head[0] == "# apc-gateway data 1"
+            assert "# period_s: 1" in head and "# speed: 10" in head
             assert any(h.startswith("time [s],seq,mode,y.y1 [V]") for h in head)
             assert len([h for h in head if not h.startswith("#")]) == 1 + 5
+
+            try:
+                import pyarrow.parquet as pq
+            except ImportError:
+                pq = None
+            if pq is not None:  # the 'parquet' extra
+                path = tmp_path / "rec.parquet"
+                code, _, err = await _cli(
+                    capsys,
+                    "record",
+                    "lab/quadtank",
+                    "--out",
+                    str(path),
+                    "--connect",
+                    ep,
+                    "--count",
+                    "8",
+                )
+                assert code == 0, err
+                table = pq.read_table(path)
+                assert table.num_rows == 8
+                assert table.column_names[:4] == ["time [s]", "seq", "mode", "y.y1 [V]"]
+                assert np.all(np.diff(table.column("seq").to_pylist()) == 1)
+                meta = {k.decode(): v.decode() for k, v in table.schema.metadata.items()}
+                assert meta["loop"] == "quadtank" and meta["period_s"] == "1"
+                assert not (tmp_path / "rec.parquet.csv").exists()
 
     # bad arguments: one line, exit 2, nothing recorded
     code, _, err = await _cli(capsys, "record", "lab/*", "--out", str(tmp_path / "x.csv"))
