@@ -203,10 +203,12 @@ def _build_parser() -> argparse.ArgumentParser:
     )
     sim.add_argument(
         "--plant",
-        choices=("quadtank", "drone", "arx", "all"),
+        type=_plant_choice,
         default=None,
-        help="plant model (with a loop file: quadtank or drone, default the scenario's; "
-        "without: drone, arx or all)",
+        metavar="PLANT",
+        help="plant model. With a loop file: quadtank or drone (default the scenario's), "
+        "identified (the loop file's [controller.prior] as the plant) or arx:MODEL.toml (an "
+        "ARX model file, e.g. a pessimistic one); without: drone, arx or all",
     )
     sim.add_argument(
         "--scenario", help="shipped scenario name (apc_gateway/scenarios/NAME.toml) or a file"
@@ -259,6 +261,16 @@ def _build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _plant_choice(text: str) -> str:
+    if text in ("quadtank", "drone", "arx", "all", "identified"):
+        return text
+    if text.startswith("arx:") and len(text) > 4:
+        return text
+    raise argparse.ArgumentTypeError(
+        f"{text!r}: expected quadtank, drone, arx, all, identified or arx:MODEL.toml"
+    )
+
+
 def _cmd_simulate_config(args: argparse.Namespace) -> int:
     import asyncio
 
@@ -279,15 +291,42 @@ def _cmd_simulate_config(args: argparse.Namespace) -> int:
             print(line, file=sys.stderr)
         return 2
     plant = args.plant or scenario.plant
-    if plant != scenario.plant:
+    model = None
+    notes: list[str] = []
+    linear = plant == "identified" or plant.startswith("arx:")
+    if linear:
+        from apc_gateway.offline.loop_sim import arx_plant_for
+
+        try:
+            model = arx_plant_for(
+                cfg,
+                "identified" if plant == "identified" else plant[4:],
+                noise_std=scenario.noise_std if plant == "identified" else None,
+                seed=scenario.seed,
+            )
+        except ValueError as exc:
+            print(f"apc-gateway simulate: {exc}", file=sys.stderr)
+            return 2
+        valves = [ev for ev in scenario.events if ev.flow_ratios]
+        if valves:  # a linear model has no valves: the scenario's other events still apply
+            scenario = scenario.model_copy(
+                update={"events": [ev for ev in scenario.events if not ev.flow_ratios]}
+            )
+            notes.append(f"{len(valves)} flow-ratio event(s) left out: the plant is a linear model")
+    elif plant != scenario.plant:
         print(
             f"apc-gateway simulate: --plant {plant} does not match scenario "
             f"{scenario.name!r}, which is for the {scenario.plant}",
             file=sys.stderr,
         )
         return 2
+    if cfg.controller.prior is None and any(ev.mode == "AUTO" for ev in scenario.events):
+        notes.append(
+            "the loop file has no [controller.prior]: AUTO is refused (apc-gateway steptest, "
+            "then apc-gateway identify --write)"
+        )
     try:
-        result, loop = asyncio.run(simulate_loop(cfg, scenario))
+        result, loop = asyncio.run(simulate_loop(cfg, scenario, model))
     except ValueError as exc:  # e.g. the loop file's signals do not fit the plant
         print(f"apc-gateway simulate: {exc}", file=sys.stderr)
         return 2
@@ -295,7 +334,8 @@ def _cmd_simulate_config(args: argparse.Namespace) -> int:
     report = {
         "config": str(args.config),
         "scenario": scenario.name,
-        "plant": scenario.plant,
+        "plant": plant,
+        "notes": notes,
         "duration_s": scenario.duration_s,
         "sample_time_s": result.sample_time,
         "final_mode": loop.status.mode.name,
@@ -327,7 +367,7 @@ def _cmd_simulate_config(args: argparse.Namespace) -> int:
         print(json.dumps(report))
         return 0
     print(
-        f"{args.config} on {scenario.plant}, scenario {scenario.name!r}: "
+        f"{args.config} on {plant}, scenario {scenario.name!r}: "
         f"{len(result.t)} cycles of {result.sample_time:g} s, final mode "
         f"{loop.status.mode.name}, covariance resets {result.resets}"
     )
@@ -338,6 +378,8 @@ def _cmd_simulate_config(args: argparse.Namespace) -> int:
             f"  {row.name:8s} {row.ise:10.4f} {row.iae:10.4f} {row.itae:11.3f} "
             f"{row.overshoot_pct:12.3f} {row.final_error:10.2e}"
         )
+    for note in notes:
+        print(f"note: {note}")
     if args.report is not None:
         print(f"report written to {report['report']}")
     return 0

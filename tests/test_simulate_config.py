@@ -59,8 +59,8 @@ def test_drone_scenario_reaches_every_waypoint(capsys):
     [
         (
             ["--scenario", "nope"],
-            "no such scenario (shipped: drone-waypoints, tank-disturbance, tank-min-phase, "
-            "tank-valve-30s)",
+            "no such scenario (shipped: drone-waypoints, mixer-steps, tank-disturbance, "
+            "tank-min-phase, tank-valve-30s)",
         ),
         (["--scenario", "drone-waypoints"], "the loop has 2 outputs and 2 inputs, the plant 4"),
         (["--scenario", "tank-min-phase", "--plant", "drone"], "does not match scenario"),
@@ -129,6 +129,99 @@ def test_shipped_scenarios_are_package_data() -> None:
     pkg = Path(apc_gateway.__file__).resolve().parent
     assert pkg / "scenarios" == SCENARIO_DIR
     names = sorted(p.stem for p in SCENARIO_DIR.glob("*.toml"))
-    assert names == ["drone-waypoints", "tank-disturbance", "tank-min-phase", "tank-valve-30s"]
+    assert names == [
+        "drone-waypoints",
+        "mixer-steps",
+        "tank-disturbance",
+        "tank-min-phase",
+        "tank-valve-30s",
+    ]
     pyproject = tomllib.loads((ROOT / "pyproject.toml").read_text())
     assert "scenarios/*.toml" in pyproject["tool"]["setuptools"]["package-data"]["apc_gateway"]
+
+
+# ------------------------------------------------ simulate on the user's own model
+def _mixer_with_prior(tmp_path: Path, scale: float = 1.0) -> Path:
+    """The mixer loop file with the true model (B scaled) as its prior."""
+    from apc_gateway.commissioning.loopfile import updated_loop_text
+    from plant_emulators.models.arx_file import load_arx_model
+
+    spec = load_arx_model(ROOT / "configs" / "models" / "mixer-2x3.toml")
+    text = (ROOT / "configs" / "mixer-modbus.toml").read_text()
+    path = tmp_path / "mixer.toml"
+    path.write_text(updated_loop_text(text, spec.A, spec.B * scale))
+    return path
+
+
+def test_tank_loop_on_its_own_prior_as_the_plant(capsys):
+    cfg = ROOT / "configs" / "quadtank-modbus.toml"
+    argv = ["simulate", str(cfg), "--scenario", "tank-min-phase", "--plant", "identified"]
+    assert main([*argv, "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["plant"] == "identified" and report["final_mode"] == "AUTO"
+    assert report["notes"] == ["1 flow-ratio event(s) left out: the plant is a linear model"]
+    rows = {r["name"]: r for r in report["outputs"]}
+    assert rows["y1"]["final_error"] < 0.05 and rows["y2"]["final_error"] < 0.05
+    assert rows["y1"]["overshoot_pct"] < 5 and rows["y2"]["overshoot_pct"] < 5
+
+
+def test_mixer_on_a_model_file_and_on_a_pessimistic_one(capsys, tmp_path):
+    loop = _mixer_with_prior(tmp_path)
+    model = ROOT / "configs" / "models" / "mixer-2x3.toml"
+    argv = ["simulate", str(loop), "--scenario", "mixer-steps", "--plant", f"arx:{model}"]
+    assert main([*argv, "--json"]) == 0
+    rows = {r["name"]: r for r in json.loads(capsys.readouterr().out)["outputs"]}
+    assert rows["q1"]["final_error"] < 0.1 and rows["q2"]["final_error"] < 0.1
+    # a pessimistic model (B_1 and B_2[0, 0] 40 % above the prior's), a user scenario file
+    slow = tmp_path / "pessimistic.toml"
+    slow.write_text(
+        model.read_text()
+        .replace("B = [\n  [[0.2,", "B = [\n  [[0.28,")
+        .replace("[[0.05, 0.25, -0.1]],\n  [[0.12", "[[0.07, 0.35, -0.14]],\n  [[0.168")
+    )
+    assert slow.read_text() != model.read_text()
+    scen = tmp_path / "steps.toml"
+    scen.write_text(
+        'name = "two-steps"\nplant = "arx"\nduration_s = 300\nnoise_std = 0.01\n'
+        '[[events]]\nt = 5\nmode = "AUTO"\n[[events]]\nt = 20\nsetpoints = { q1 = 44.0 }\n'
+    )
+    argv = ["simulate", str(loop), "--scenario", str(scen), "--plant", f"arx:{slow}", "--json"]
+    assert main(argv) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["scenario"] == "two-steps" and report["final_mode"] == "AUTO"
+    rows = {r["name"]: r for r in report["outputs"]}
+    assert rows["q1"]["final_error"] < 0.1  # the adaptation copes with the gain error
+
+
+@pytest.mark.parametrize(
+    ("plant", "loop", "message"),
+    [
+        ("identified", "mixer-modbus.toml", "the loop file has no [controller.prior]"),
+        ("arx:configs/models/mixer-2x3.toml", "quadtank-modbus.toml", "outputs are q1, q2"),
+        ("arx:/nonexistent.toml", "quadtank-modbus.toml", "cannot read"),
+        ("bogus", "quadtank-modbus.toml", "expected quadtank, drone, arx, all, identified"),
+    ],
+)
+def test_simulate_plant_errors_are_one_line(capsys, plant, loop, message):
+    cfg = ROOT / "configs" / loop
+    scenario = "mixer-steps" if loop.startswith("mixer") else "tank-min-phase"
+    argv = ["simulate", str(cfg), "--scenario", scenario, "--plant", plant]
+    code = main(argv)
+    err = capsys.readouterr().err
+    assert code == 2 and message in err and "Traceback" not in err
+
+
+def test_an_arx_scenario_needs_a_linear_plant(capsys):
+    cfg = ROOT / "configs" / "quadtank-modbus.toml"
+    assert main(["simulate", str(cfg), "--scenario", "mixer-steps"]) == 2
+    assert "give --plant identified or --plant arx:MODEL.toml" in capsys.readouterr().err
+
+
+def test_an_arx_model_sampled_at_another_period_is_refused(capsys, tmp_path):
+    model = tmp_path / "m.toml"
+    text = (ROOT / "configs" / "models" / "mixer-2x3.toml").read_text()
+    model.write_text(text.replace("sample_time_s = 1.0", "sample_time_s = 0.5"))
+    loop = _mixer_with_prior(tmp_path)
+    argv = ["simulate", str(loop), "--scenario", "mixer-steps", "--plant", f"arx:{model}"]
+    assert main(argv) == 2
+    assert "sampled every 0.5 s, the loop runs every 1 s" in capsys.readouterr().err

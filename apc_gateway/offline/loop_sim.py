@@ -25,7 +25,7 @@ from plant_emulators.models.base import PlantModel
 from .closed_loop import ClosedLoopResult
 from .scenario import Scenario
 
-__all__ = ["SimulatedPlc", "make_plant", "simulate_loop"]
+__all__ = ["SimulatedPlc", "arx_plant_for", "make_plant", "simulate_loop"]
 
 
 class SimulatedPlc:
@@ -112,8 +112,78 @@ class SimulatedPlc:
         self.time += dt
 
 
+def arx_plant_for(
+    config: LoopConfig, source: str, *, noise_std: float | None = None, seed: int = 1
+) -> PlantModel:
+    """A linear plant for ``config``: its own prior (``"identified"``) or a model file.
+
+    Parameters
+    ----------
+    config : LoopConfig
+    source : str
+        ``"identified"``: the loop file's ``[controller.prior]`` as the plant, at rest at
+        the loop's operating point (inputs ``initial`` else ``safe``, outputs
+        ``setpoint_default``; with ``offset = "none"`` the
+        prior is absolute and rests where its inputs put it). Otherwise the path of an ARX
+        model file (``plant_emulators.models.arx_file``), signals matched by name.
+    noise_std : float, optional
+        Sensor noise (default: none for the prior, the file's ``noise_std``).
+    seed : int
+
+    Raises
+    ------
+    ValueError
+        With what does not fit (no prior, names, sample time).
+    """
+    from plant_emulators.models.arx_file import load_arx_model
+    from plant_emulators.models.arx_plant import ArxPlant
+    from plant_emulators.models.base import ModelError
+
+    T = config.period_s
+    outs = [o.name for o in config.outputs]
+    ins = [i.name for i in config.inputs]
+    if source == "identified":
+        prior = config.controller.prior
+        if prior is None:
+            raise ValueError(
+                "--plant identified: the loop file has no [controller.prior] (apc-gateway "
+                "identify --write gives it one), or use --plant arx:MODEL.toml"
+            )
+        A, B = np.array(prior.A, dtype=float), np.array(prior.B, dtype=float)
+        u0 = np.array([i.initial if i.initial is not None else i.safe for i in config.inputs])
+        y0 = np.array([o.setpoint_default for o in config.outputs], dtype=float)
+        r = A.shape[1]
+        c = (
+            np.zeros(r)
+            if config.controller.offset == "none"
+            else (np.eye(r) - A.sum(axis=0)) @ y0 - B.sum(axis=0) @ u0
+        )
+        try:
+            plant = ArxPlant(A, B, T, c=c, noise_std=noise_std or 0.0, seed=seed)
+            plant.rest(u0)
+        except (ModelError, np.linalg.LinAlgError) as exc:
+            raise ValueError(f"--plant identified: the prior is no plant: {exc}") from None
+        plant.output_names, plant.input_names = tuple(outs), tuple(ins)
+        return plant  # type: ignore[return-value]
+    try:
+        spec = load_arx_model(source)
+        if not math.isclose(spec.sample_time, T, rel_tol=1e-9):
+            raise ValueError(
+                f"--plant arx:{source}: the model is sampled every {spec.sample_time:g} s, "
+                f"the loop runs every {T:g} s"
+            )
+        return spec.plant(noise_std=noise_std, seed=seed, outputs=outs, inputs=ins)  # type: ignore[return-value]
+    except ModelError as exc:
+        raise ValueError(f"--plant arx:{source}: {exc}") from None
+
+
 def make_plant(scenario: Scenario) -> PlantModel:
     """The plant model a scenario names (with its noise and seed)."""
+    if scenario.plant == "arx":
+        raise ValueError(
+            f"scenario {scenario.name!r} is for a linear model: give --plant identified or "
+            "--plant arx:MODEL.toml"
+        )
     if scenario.plant == "quadtank":
         return QuadTankModel(
             load_params(scenario.params), noise_std=scenario.noise_std, seed=scenario.seed

@@ -22,8 +22,10 @@ A scenario file (TOML) names a plant and lists timed events in plant seconds::
     flow_ratios = { g1 = 0.6 }   # the paper's online valve change
 
 Events may also carry ``output_disturbance = { y1 = 0.3 }`` (a constant offset added to a
-measured output from then on). Shipped scenarios live in ``apc_gateway/scenarios/``
-(package data).
+measured output from then on). ``plant = "arx"`` is a scenario for a linear model the
+user gives (``simulate LOOP --plant identified`` or ``--plant arx:MODEL.toml``): its
+setpoints name the loop's outputs; it has no flow ratios. Shipped scenarios live in
+``apc_gateway/scenarios/`` (package data).
 """
 
 from __future__ import annotations
@@ -60,7 +62,7 @@ class Scenario(_Model):
     """A named experiment on one plant."""
 
     name: Annotated[str, Field(pattern=r"^[A-Za-z][A-Za-z0-9_-]{0,63}$")]
-    plant: Literal["quadtank", "drone"]
+    plant: Literal["quadtank", "drone", "arx"]
     params: str = "paper"
     duration_s: Annotated[float, Field(gt=0, le=1e6)]
     noise_std: Annotated[float, Field(ge=0, allow_inf_nan=False)] = 0.0
