@@ -172,7 +172,7 @@ def test_mixer_on_a_model_file_and_on_a_pessimistic_one(capsys, tmp_path):
     assert main([*argv, "--json"]) == 0
     rows = {r["name"]: r for r in json.loads(capsys.readouterr().out)["outputs"]}
     assert rows["q1"]["final_error"] < 0.1 and rows["q2"]["final_error"] < 0.1
-    # a pessimistic model (B_1 and B_2[0, 0] 40 % above the prior's), a user scenario file
+    # a pessimistic model (five of B's coefficients 40 % above the prior's), a user scenario
     slow = tmp_path / "pessimistic.toml"
     slow.write_text(
         model.read_text()
