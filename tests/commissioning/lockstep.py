@@ -1,4 +1,4 @@
-"""A real emulator (runner + Modbus TCP server) and a control loop on one virtual clock.
+"""A real emulator (runner + Modbus TCP or OPC UA server) and a control loop on one clock.
 
 The loop's clock jumps to each deadline and, before the loop reads, the plant is advanced
 to exactly that time (``PlantRunner.tick(now)``): sampling is exact whatever the load of
@@ -18,6 +18,7 @@ from typing import Any
 from apc_gateway.config import LoopConfig
 from apc_gateway.runtime import ManualClock
 from plant_emulators.servers.modbus_server import ModbusPlantServer
+from plant_emulators.servers.opcua_server import OpcUaPlantServer
 from plant_emulators.servers.plant_runner import PlantRunner
 from plant_emulators.servers.plants import Plant
 
@@ -47,13 +48,16 @@ class LockstepClock(ManualClock):
 @dataclass
 class Lockstep:
     runner: PlantRunner
-    server: ModbusPlantServer
+    server: ModbusPlantServer | OpcUaPlantServer
     clock: LockstepClock
     writes: list[dict[str, Any]] = field(default_factory=list)
 
     def config(self, base: LoopConfig, **updates: Any) -> LoopConfig:
-        host, port = self.server.address
-        plant = base.plant.model_copy(update={"host": host, "port": port})
+        if isinstance(self.server, OpcUaPlantServer):
+            plant = base.plant.model_copy(update={"endpoint": self.server.endpoint})
+        else:
+            host, port = self.server.address
+            plant = base.plant.model_copy(update={"host": host, "port": port})
         telemetry = base.telemetry.model_copy(update={"enabled": False})
         return base.model_copy(update={"plant": plant, "telemetry": telemetry, **updates})
 
@@ -63,7 +67,9 @@ class Lockstep:
 
 
 @contextlib.asynccontextmanager
-async def lockstep(plant: Plant, *, noise: float = 0.002, seed: int = 1) -> AsyncIterator[Lockstep]:
+async def lockstep(
+    plant: Plant, *, noise: float = 0.002, seed: int = 1, protocol: str = "modbus"
+) -> AsyncIterator[Lockstep]:
     holder: dict[str, LockstepClock] = {}
     runner = PlantRunner(
         plant,
@@ -77,7 +83,11 @@ async def lockstep(plant: Plant, *, noise: float = 0.002, seed: int = 1) -> Asyn
     clock = LockstepClock(runner)
     holder["clock"] = clock
     runner.start(0.0)
-    server = ModbusPlantServer(runner, "127.0.0.1", 0)
+    server: ModbusPlantServer | OpcUaPlantServer
+    if protocol == "opcua":
+        server = OpcUaPlantServer(runner, f"opc.tcp://127.0.0.1:0/{plant.name}")
+    else:
+        server = ModbusPlantServer(runner, "127.0.0.1", 0)
     ls = Lockstep(runner, server, clock)
     original = runner.write_many
 

@@ -1,8 +1,9 @@
 """A new plant nobody here configured: the 2-output, 3-input ARX mixer with offsets.
 
-``plant-emulator arx --model configs/models/mixer-2x3.toml`` (its runner and Modbus TCP
-server, in process) with the loop file that has no prior (``configs/mixer-modbus.toml``):
-step test, identify --write, then AUTO on setpoint steps of both outputs.
+``plant-emulator arx --model configs/models/mixer-2x3.toml`` (its runner and its Modbus TCP
+or OPC UA server, in process) with the loop files that have no prior
+(``configs/mixer-modbus.toml``, ``configs/mixer-opcua.toml``): step test, identify
+--write, then AUTO on setpoint steps of both outputs, once over each protocol.
 """
 
 from __future__ import annotations
@@ -29,7 +30,6 @@ from plant_emulators.servers.plants import ArxEmulatedPlant
 
 ROOT = Path(__file__).resolve().parents[2]
 MODEL = ROOT / "configs" / "models" / "mixer-2x3.toml"
-LOOP = ROOT / "configs" / "mixer-modbus.toml"
 NOISE = 0.01  # %, the model file's noise_std
 STEPS = [(20.0, {"q1": 45.0}), (150.0, {"q2": 22.0}), (280.0, {"q1": 42.0, "q2": 27.0})]
 DURATION = 420.0
@@ -39,9 +39,9 @@ def _no_telemetry(cfg):
     return cfg.model_copy(update={"persistence": cfg.persistence.model_copy(update={"path": None})})
 
 
-async def _steptest(tmp: Path, loop_file: Path) -> Path:
+async def _steptest(tmp: Path, loop_file: Path, protocol: str) -> Path:
     spec = load_arx_model(MODEL)
-    async with lockstep(ArxEmulatedPlant(spec), noise=NOISE, seed=11) as ls:
+    async with lockstep(ArxEmulatedPlant(spec), noise=NOISE, seed=11, protocol=protocol) as ls:
         cfg = _no_telemetry(ls.config(load_loop_config(loop_file)))
         assert cfg.controller.prior is None
         ls.clock.at(3.0, lambda: ls.runner.write("mode_request", cfg.mode.codes["TEST"]))
@@ -57,15 +57,18 @@ async def _steptest(tmp: Path, loop_file: Path) -> Path:
         )
         assert result.state == "finished", result.reason
         # never outside an input's range or rate, on what the emulator received
-        u = np.array([[w[n] for n in ("f1", "f2", "f3")] for w in ls.writes if "f1" in w])
-        assert np.all(u >= 0.0) and np.all(u <= 20.0)
-        assert np.max(np.abs(np.diff(u, axis=0))) <= 0.5 + 1e-6
+        # (OPC UA writes arrive one node at a time: each input's own sequence)
+        for name, u0 in zip(("f1", "f2", "f3"), spec.u0.tolist(), strict=True):
+            u = np.array([u0] + [w[name] for w in ls.writes if name in w])
+            assert u.size > 800, name
+            assert np.all(u >= 0.0) and np.all(u <= 20.0), name
+            assert np.max(np.abs(np.diff(u))) <= 0.5 + 1e-6, name
         return out
 
 
-async def _auto(loop_file: Path) -> ClosedLoopResult:
+async def _auto(loop_file: Path, protocol: str) -> ClosedLoopResult:
     spec = load_arx_model(MODEL)
-    async with lockstep(ArxEmulatedPlant(spec), noise=NOISE, seed=12) as ls:
+    async with lockstep(ArxEmulatedPlant(spec), noise=NOISE, seed=12, protocol=protocol) as ls:
         cfg = _no_telemetry(ls.config(load_loop_config(loop_file)))
         log: list[tuple] = []
         stop = asyncio.Event()
@@ -114,13 +117,14 @@ async def _auto(loop_file: Path) -> ClosedLoopResult:
     )
 
 
-@pytest.fixture(scope="module")
-def mixer(tmp_path_factory: pytest.TempPathFactory) -> dict:
-    tmp = tmp_path_factory.mktemp("mixer")
+@pytest.fixture(scope="module", params=["modbus", "opcua"])
+def mixer(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory) -> dict:
+    protocol = request.param
+    tmp = tmp_path_factory.mktemp(f"mixer-{protocol}")
     loop_file = tmp / "mixer.toml"
-    shutil.copy(LOOP, loop_file)
-    data = asyncio.run(_steptest(tmp, loop_file))
-    return {"tmp": tmp, "loop": loop_file, "data": data}
+    shutil.copy(ROOT / "configs" / f"mixer-{protocol}.toml", loop_file)
+    data = asyncio.run(_steptest(tmp, loop_file, protocol))
+    return {"tmp": tmp, "loop": loop_file, "data": data, "protocol": protocol}
 
 
 def test_identified_b_is_within_10_percent_of_the_true_b(mixer, capsys):
@@ -155,7 +159,7 @@ def test_identified_b_is_within_10_percent_of_the_true_b(mixer, capsys):
 def test_auto_tracks_steps_on_both_outputs(mixer):
     if "[controller.prior]" not in mixer["loop"].read_text():
         pytest.skip("needs the identify test's --write")
-    res = asyncio.run(_auto(mixer["loop"]))
+    res = asyncio.run(_auto(mixer["loop"], mixer["protocol"]))
     rows = {r.name: r for r in summarize(res)}
     print("\nfigures: mixer AUTO", {k: vars(v) for k, v in rows.items()})
     for name in ("q1", "q2"):
