@@ -107,6 +107,14 @@ def add_commissioning_parsers(sub: Any) -> None:
     )
     idf.add_argument("--from", dest="start", type=float, metavar="S", help="use rows from S s")
     idf.add_argument("--to", dest="end", type=float, metavar="S", help="use rows up to S s")
+    idf.add_argument(
+        "--fill-gaps",
+        type=int,
+        default=0,
+        metavar="K",
+        help="fill gaps in time of up to K missed cycles (inputs held, outputs interpolated; "
+        "a seq jump is never filled); default 0: refuse every gap",
+    )
     idf.add_argument("--plot", type=Path, metavar="FILE.png", help="measured vs simulated")
     idf.add_argument("--model-out", type=Path, metavar="MODEL.toml", help="also an ARX model file")
     idf.add_argument("--write", action="store_true", help="write the prior into the loop file")

@@ -4,6 +4,13 @@
 :class:`~apc_gateway.datafile.DataFile` and refuses data that cannot identify the model,
 naming why: a missing signal, another period, too few rows, a gap in time or ``seq``, a
 bad quality or a missing value, or an input that does not move.
+
+A gateway on a loaded host can miss a cycle (a slot skipped, nothing read or written):
+the time column then jumps by two periods while ``seq`` goes on by one. With
+``fill_gaps = k`` such gaps of up to ``k`` missed periods are filled: the inputs held (the
+plant kept the last written value: nothing was written in a missed slot) and the outputs
+interpolated linearly. A ``seq`` jump (records lost on the way) is never filled: what the
+gateway wrote then is unknown.
 """
 
 from __future__ import annotations
@@ -37,6 +44,9 @@ class IdentData:
     period_s : float
     first_row : int
         Index of the first used row in the file.
+    filled : tuple of (int, int)
+        Missed cycles filled in: ``(row, periods)``, the data row (from 1) after which
+        ``periods`` samples were interpolated.
     """
 
     y: np.ndarray
@@ -45,6 +55,7 @@ class IdentData:
     inputs: tuple[str, ...]
     period_s: float
     first_row: int
+    filled: tuple[tuple[int, int], ...] = ()
 
     @property
     def samples(self) -> int:
@@ -64,6 +75,7 @@ def identification_data(
     start_s: float | None = None,
     end_s: float | None = None,
     orders: tuple[int, int] | None = None,
+    fill_gaps: int = 0,
 ) -> IdentData:
     """The loop's signals from a data file, checked.
 
@@ -76,6 +88,9 @@ def identification_data(
         Use only the rows from/up to these plant seconds after the first row.
     orders : (int, int), optional
         Largest ``(n, m)`` to be fitted (for the length check; default the loop's).
+    fill_gaps : int
+        Fill gaps in time of up to this many missed periods (``seq`` without a jump): see
+        the module's docstring. 0: refuse every gap.
 
     Returns
     -------
@@ -131,8 +146,11 @@ def identification_data(
             f"too short: {y.shape[0]} rows, need at least {need} to fit and validate "
             f"n = {n}, m = {m} for {len(outputs)} outputs and {len(inputs)} inputs"
         )
-    _no_gaps(df, lo, hi, rel, T)
+    missed = _no_gaps(df, lo, hi, rel, T, fill_gaps)
     _good_quality(df, lo, hi, outputs, y, u, inputs)
+    filled: list[tuple[int, int]] = []
+    if missed:
+        y, u, filled = _fill(y, u, missed, lo)
     for j, name in enumerate(inputs):
         span = float(np.ptp(u[:, j]))
         rng = cfg.inputs[j].range
@@ -147,7 +165,7 @@ def identification_data(
                 )
                 + f" over rows {lo + 1}..{hi} (a step test moves every input)"
             )
-    return IdentData(y, u, outputs, inputs, T, lo)
+    return IdentData(y, u, outputs, inputs, T, lo, tuple(filled))
 
 
 def _speed(df: DataFile) -> float:
@@ -161,7 +179,10 @@ def _speed(df: DataFile) -> float:
     return speed
 
 
-def _no_gaps(df: DataFile, lo: int, hi: int, rel: np.ndarray, T: float) -> None:
+def _no_gaps(
+    df: DataFile, lo: int, hi: int, rel: np.ndarray, T: float, fill_gaps: int = 0
+) -> dict[int, int]:
+    """Refuse gaps; return the missed cycles to fill (index in the used rows -> count)."""
     names = {c.name for c in df.columns}
     if "seq" in names:
         seq = np.array(df.column("seq")[lo:hi], dtype=float)
@@ -177,13 +198,47 @@ def _no_gaps(df: DataFile, lo: int, hi: int, rel: np.ndarray, T: float) -> None:
                 "(--from/--to)"
             )
     dt = np.diff(rel[lo:hi])
+    periods = np.rint(dt / T).astype(int)
+    on_grid = np.abs(dt - periods * T) <= 0.45 * T
     bad = np.flatnonzero((dt > 1.9 * T) | (dt <= 0))
-    if bad.size:
-        k = int(bad[0]) + lo
+    fillable = [
+        int(k) for k in bad if on_grid[k] and 2 <= periods[k] <= fill_gaps + 1 and fill_gaps > 0
+    ]
+    refused = [int(k) for k in bad if int(k) not in set(fillable)]
+    if refused:
+        k = refused[0] + lo
+        short = all(on_grid[j] and 2 <= periods[j] <= 4 for j in bad)
+        need = int(periods[bad].max()) - 1
+        hint = (
+            f"; they are missed cycles: --fill-gaps {need} fills them"
+            if short and fill_gaps < need
+            else ""
+        )
         raise IdentificationError(
             f"gap: {dt[k - lo]:.3g} s between rows {k + 1} and {k + 2} (period {T:g} s; "
-            f"{bad.size} gaps): identify a part without gaps (--from/--to)"
+            f"{bad.size} gaps): identify a part without gaps (--from/--to){hint}"
         )
+    return {k: int(periods[k]) - 1 for k in fillable}
+
+
+def _fill(
+    y: np.ndarray, u: np.ndarray, missed: dict[int, int], lo: int
+) -> tuple[np.ndarray, np.ndarray, list[tuple[int, int]]]:
+    """Insert the missed samples: inputs held, outputs interpolated (see the module)."""
+    ys, us, filled = [], [], []
+    start = 0
+    for k in sorted(missed):
+        count = missed[k]
+        ys.append(y[start : k + 1])
+        us.append(u[start : k + 1])
+        w = np.arange(1, count + 1)[:, None] / (count + 1)
+        ys.append(y[k] + w * (y[k + 1] - y[k]))
+        us.append(np.repeat(u[k : k + 1], count, axis=0))
+        filled.append((k + lo + 1, count))
+        start = k + 1
+    ys.append(y[start:])
+    us.append(u[start:])
+    return np.concatenate(ys), np.concatenate(us), filled
 
 
 def _good_quality(

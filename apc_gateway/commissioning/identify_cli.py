@@ -35,6 +35,12 @@ def report_lines(res: Any, data: Any, outputs: list[str], inputs: list[str]) -> 
         f"{data.samples} rows ({data.samples * T:g} s), estimation rows 1..{val.start}, "
         f"validation {val.start + 1}..{val.stop} (simulation from the measured outputs)",
     ]
+    if getattr(data, "filled", ()):
+        rows = ", ".join(f"{row}" + (f" (x{k})" if k > 1 else "") for row, k in data.filled)
+        lines.append(
+            f"filled {sum(k for _, k in data.filled)} missed cycles after rows {rows}: inputs "
+            "held, outputs interpolated"
+        )
     for i, name in enumerate(outputs):
         w = res.whiteness[i]
         cross = ", ".join(
@@ -146,8 +152,15 @@ def identify_command(args: argparse.Namespace) -> int:
         return _fail(str(exc))
     c = cfg.controller
     try:
+        if args.fill_gaps < 0:
+            return _fail(f"--fill-gaps {args.fill_gaps}: must be >= 0")
         data = identification_data(
-            df, cfg, start_s=args.start, end_s=args.end, orders=(3, 3) if args.orders else None
+            df,
+            cfg,
+            start_s=args.start,
+            end_s=args.end,
+            orders=(3, 3) if args.orders else None,
+            fill_gaps=args.fill_gaps,
         )
         res = identify(
             data, c.n, c.m, c.offset, validation=args.validation, select_orders=args.orders
@@ -188,7 +201,9 @@ def identify_command(args: argparse.Namespace) -> int:
         except OSError as exc:
             return _fail(f"{args.loop}: cannot write: {exc}")
     if args.json:
-        print(json.dumps(_as_json(res, outputs, inputs, problems, warnings, wrote, block)))
+        doc = _as_json(res, outputs, inputs, problems, warnings, wrote, block)
+        doc["filled"] = [list(f) for f in data.filled]
+        print(json.dumps(doc))
     else:
         for line in report_lines(res, data, outputs, inputs):
             print(line)

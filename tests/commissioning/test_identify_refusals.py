@@ -158,3 +158,28 @@ def test_the_loop_file_writer_refuses_non_finite_coefficients():
     B[1, 0, 0] = np.inf
     with pytest.raises(LoopFileError, match="non-finite"):
         updated_loop_text(LOOP.read_text(), A, B)
+
+
+def test_missed_cycles_are_refused_unless_filled_and_seq_gaps_never(tmp_path, loop, capsys):
+    recs = _records()
+    del recs[250]  # a missed cycle: the clock jumps by two periods, seq goes on by one
+    for k, r in enumerate(recs):
+        r["seq"] = k
+    data = _write(tmp_path / "d.csv", recs)
+    code, _, err = _identify(capsys, data, loop)
+    assert code == 2
+    assert "gap: 2 s between rows 250 and 251" in err
+    assert "they are missed cycles: --fill-gaps 1 fills them" in err
+
+    code = main(["identify", str(data), "--loop", str(loop), "--fill-gaps", "1"])
+    out = capsys.readouterr().out
+    assert code == 0
+    assert "filled 1 missed cycles after rows 250: inputs held, outputs interpolated" in out
+
+    recs = _records()
+    del recs[250]  # lost on the way: seq jumps too; what was written then is unknown
+    code = main(
+        ["identify", str(_write(tmp_path / "e.csv", recs)), "--loop", str(loop), "--fill-gaps", "3"]
+    )
+    assert code == 2
+    assert "gap: seq jumps from 249 to 251" in capsys.readouterr().err
