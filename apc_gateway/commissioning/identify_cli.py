@@ -77,12 +77,29 @@ def report_lines(res: Any, data: Any, outputs: list[str], inputs: list[str]) -> 
 
 
 def model_toml(res: Any, data: Any, cfg: Any, source: str) -> str:
-    """An ARX model file (``plant-emulator arx --model``, ``simulate --plant arx:``)."""
+    """An ARX model file (``plant-emulator arx --model``, ``simulate --plant arx:``).
+
+    Raises
+    ------
+    ValueError
+        The model has no steady state, or its operating point is outside a range (the
+        file would not load).
+    """
     from .loopfile import format_prior
 
     u0 = data.u[: max(res.n, res.m) + 1].mean(axis=0)
     r = res.A.shape[1]
-    y0 = np.linalg.solve(np.eye(r) - res.A.sum(axis=0), res.B.sum(axis=0) @ u0 + res.c)
+    try:
+        y0 = np.linalg.solve(np.eye(r) - res.A.sum(axis=0), res.B.sum(axis=0) @ u0 + res.c)
+    except np.linalg.LinAlgError:
+        raise ValueError("the model has no steady state (I - sum A is singular)") from None
+    for i, o in enumerate(cfg.outputs):
+        lo, hi = o.range
+        if not (np.isfinite(y0[i]) and lo <= y0[i] <= hi):
+            raise ValueError(
+                f"the model's operating point {o.name} = {y0[i]:.6g} (its rest for the first "
+                f"inputs of the data) is outside the output's range [{lo:g}, {hi:g}]"
+            )
     noise = float(np.mean(np.std(res.y_val - res.y_sim, axis=0)))
     block = format_prior(res.A, res.B).split("\n", 1)[1]
     outs = "\n".join(
@@ -190,7 +207,10 @@ def identify_command(args: argparse.Namespace) -> int:
             return _fail(f"--plot {args.plot}: {exc}")
     if args.model_out is not None:
         try:
-            args.model_out.write_text(model_toml(res, data, cfg, args.data.name), encoding="utf-8")
+            text = model_toml(res, data, cfg, args.data.name)
+            args.model_out.write_text(text, encoding="utf-8")
+        except ValueError as exc:
+            return _fail(f"--model-out {args.model_out}: {exc}: nothing written")
         except OSError as exc:
             return _fail(f"--model-out {args.model_out}: {exc}")
     wrote = False

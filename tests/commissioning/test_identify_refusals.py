@@ -24,7 +24,9 @@ B = np.array([[[0.1, 0.02], [0.03, 0.12]], [[0.05, 0.01], [0.02, 0.04]]])
 
 def _records(n: int = 600, seed: int = 4) -> list[dict]:
     rng = np.random.default_rng(seed)
-    plant = ArxPlant(A, B, 1.0, c=[0.3, 0.4], noise_std=0.002, seed=seed)
+    rest = np.array([5.0, 4.0])  # V: the outputs at rest for inputs 2.5 V, in their range
+    c = (np.eye(2) - A.sum(axis=0)) @ rest - B.sum(axis=0) @ np.full(2, 2.5)
+    plant = ArxPlant(A, B, 1.0, c=c, noise_std=0.002, seed=seed)
     plant.rest([2.5, 2.5])
     u = np.full(2, 2.5)
     recs = []
