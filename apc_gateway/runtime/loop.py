@@ -250,7 +250,7 @@ class ControlLoop:
         if self.status.mode != Mode.TEST:
             return False
         self.modes.mode = Mode.MANUAL
-        self._set_mode(Mode.MANUAL, reason, planned=True, who=who)
+        self.set_mode(Mode.MANUAL, reason, planned=True, who=who)
         self.mode_register.assert_next = True
         return True
 
@@ -645,7 +645,7 @@ class ControlLoop:
         cmd = test.programme.step(y, u_now)
         if cmd.done is not None:
             self.modes.mode = Mode.MANUAL
-            self._set_mode(Mode.MANUAL, cmd.done)
+            self.set_mode(Mode.MANUAL, cmd.done)
             self.mode_register.assert_next = True
             return self._restore(writes, u_now)
         u = test.guard(cmd.u, self._u_last if self._u_last is not None else u_now)
