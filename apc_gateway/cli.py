@@ -710,6 +710,7 @@ def _cmd_tail(args: argparse.Namespace) -> int:
                 max_records=args.count,
                 duration=args.duration,
                 json_lines=args.json,
+                out=sys.stdout,
             )
         )
     except KeyboardInterrupt:

@@ -35,7 +35,10 @@ def test_simulate_prints_a_table(capsys):
 @pytest.mark.parametrize(
     ("argv", "message"),
     [
-        (["simulate", "--plant", "boat"], "argument --plant: invalid choice: 'boat'"),
+        (
+            ["simulate", "--plant", "boat"],
+            "argument --plant: 'boat': expected quadtank, drone, arx, all, identified or arx:",
+        ),
         (["bench", "controller", "--samples", "0"], "argument --samples: must be >= 1, got 0"),
         (["bench", "controller", "--samples", "x"], "must be a whole number, got 'x'"),
         (["frobnicate"], "invalid choice: 'frobnicate'"),

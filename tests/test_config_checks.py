@@ -1053,6 +1053,9 @@ def test_a_dangerous_file_is_refused_or_warned_about(
 def test_shipped_loop_files_warn_only_where_they_are_risky(capsys):
     for path in sorted(CONFIGS.glob("*.toml")):
         lines = warnings_for(load_loop_config(path), path=path)
+        if path.name.startswith("mixer-"):  # loops before commissioning: no model yet
+            assert len(lines) == 1 and "controller.prior: none yet" in lines[0], path.name
+            continue
         assert lines == [], path.name
 
 

@@ -8,9 +8,7 @@ traceback, nothing written to the plant).
 from __future__ import annotations
 
 import argparse
-import asyncio
 import math
-import signal as _signal
 import sys
 import time
 from pathlib import Path
@@ -210,6 +208,9 @@ def _progress_printer(out: TextIO, period_s: float, speed: float) -> Any:
 
 def run_steptest(args: argparse.Namespace) -> int:
     """``apc-gateway steptest LOOP.toml --amplitude A --tau S --out DATA.csv``."""
+    import asyncio  # here, not at the top: the parser is built for every command (health)
+    import signal as _signal
+
     from apc_gateway.app import build_adapter, build_sinks
     from apc_gateway.config import ConfigError, load_loop_config
 

@@ -131,7 +131,7 @@ def test_cmd_and_status_exit_2_when_no_gateway_answers(capsys):
     assert main(["cmd", "lab", "mode", "AUTO"]) == 2
     assert "expected SITE/LOOP" in capsys.readouterr().err
     assert main(["cmd", "lab/tank", "mode", "RUN"]) == 2
-    assert "expected AUTO, MANUAL, HOLD or MONITOR" in capsys.readouterr().err
+    assert "expected AUTO, MANUAL, HOLD, MONITOR or TEST" in capsys.readouterr().err
     assert main(["cmd", "lab/tank", "setpoint", "y1"]) == 2
     assert "usage: cmd SITE/LOOP setpoint NAME VALUE" in capsys.readouterr().err
     assert main(["status", "--config", "/nonexistent.json5"]) == 2

@@ -20,7 +20,17 @@ from plant_emulators.servers.signal_map import (
     quadtank_signal_map,
 )
 
-MAPS = {"quadtank": quadtank_signal_map(), "drone": drone_signal_map()}
+MIXER = Path(__file__).parents[2] / "configs" / "models" / "mixer-2x3.toml"
+
+
+def _arx_map() -> SignalMap:
+    from plant_emulators.models.arx_file import load_arx_model
+    from plant_emulators.servers.plants import ArxEmulatedPlant
+
+    return ArxEmulatedPlant(load_arx_model(MIXER)).signal_map
+
+
+MAPS = {"quadtank": quadtank_signal_map(), "drone": drone_signal_map(), "arx": _arx_map()}
 
 
 @pytest.mark.parametrize("plant", PLANTS)
