@@ -210,6 +210,7 @@ def run_steptest(args: argparse.Namespace) -> int:
     """``apc-gateway steptest LOOP.toml --amplitude A --tau S --out DATA.csv``."""
     import asyncio  # here, not at the top: the parser is built for every command (health)
     import signal as _signal
+    import threading
 
     from apc_gateway.app import build_adapter, build_sinks
     from apc_gateway.config import ConfigError, load_loop_config
@@ -270,8 +271,9 @@ def run_steptest(args: argparse.Namespace) -> int:
                 stop.set()  # a second signal: stop now
             interrupt.set()
 
-        for sig in (_signal.SIGINT, _signal.SIGTERM):
-            aloop.add_signal_handler(sig, on_signal)
+        if threading.current_thread() is threading.main_thread():  # (not when embedded)
+            for sig in (_signal.SIGINT, _signal.SIGTERM):
+                aloop.add_signal_handler(sig, on_signal)
         sinks = {} if args.no_telemetry or not cfg.telemetry.enabled else None
         sink = None
         if sinks is None:
