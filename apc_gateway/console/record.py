@@ -226,7 +226,32 @@ class Recording:
         stop: threading.Event | None = None,
         on_row: Callable[[str, LoopRecording], None] | None = None,
     ) -> RecordStats:
-        """Record until ``duration`` wall seconds, ``count`` rows or ``stop``; return stats."""
+        """Record until ``duration`` wall seconds, ``count`` rows or ``stop``.
+
+        Parameters
+        ----------
+        duration : float, optional
+            Wall seconds to record.
+        count : int, optional
+            Rows to record (over all loops).
+        stop : threading.Event, optional
+            Set from another thread (a signal handler) to stop.
+        on_row : callable, optional
+            ``on_row("site/loop", recording)`` after each row (progress).
+
+        Returns
+        -------
+        RecordStats
+            Rows, missed records and restarts per loop; every file is closed (and a
+            Parquet file converted) before it returns.
+
+        Raises
+        ------
+        RecordError
+            A second loop for a stream, a bad path template.
+        OSError
+            A file cannot be written.
+        """
         stop = stop or threading.Event()
         t0 = self.clock()
         sub = self.fabric.subscribe(
