@@ -53,11 +53,14 @@ class Lockstep:
     writes: list[dict[str, Any]] = field(default_factory=list)
 
     def config(self, base: LoopConfig, **updates: Any) -> LoopConfig:
+        # The plant waits for the loop (virtual time does not pass during a request): a
+        # generous real-time timeout, so a loaded host never turns into a bad cycle.
         if isinstance(self.server, OpcUaPlantServer):
-            plant = base.plant.model_copy(update={"endpoint": self.server.endpoint})
+            where = {"endpoint": self.server.endpoint}
         else:
             host, port = self.server.address
-            plant = base.plant.model_copy(update={"host": host, "port": port})
+            where = {"host": host, "port": port}
+        plant = base.plant.model_copy(update={**where, "timeout_s": 10.0})
         telemetry = base.telemetry.model_copy(update={"enabled": False})
         return base.model_copy(update={"plant": plant, "telemetry": telemetry, **updates})
 

@@ -144,8 +144,10 @@ def test_identify_fits_both_levels_to_90_percent_and_write_keeps_the_rest(commis
     loop_file: Path = commissioned["loop"]
     before = loop_file.read_text()
     argv = ["identify", str(commissioned["data"]), "--loop", str(loop_file), "--json"]
-    assert main(argv) == 0
-    report = json.loads(capsys.readouterr().out)
+    code = main(argv)
+    out, err = capsys.readouterr()
+    assert code == 0, err
+    report = json.loads(out)
     fits = {k: o["fit_pct"] for k, o in report["outputs"].items()}
     commissioned["fit"] = fits
     assert fits["y1"] >= 90.0 and fits["y2"] >= 90.0, fits
