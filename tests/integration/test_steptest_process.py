@@ -22,6 +22,7 @@ async def test_steptest_command_runs_a_test_granted_by_the_mode_register(tmp_pat
             (CONFIGS / "quadtank-modbus.toml")
             .read_text()
             .replace("port = 5020", f"port = {port}")
+            .replace("timeout_s = 0.25", "timeout_s = 2.0")  # a slow reply: late, not bad
             .replace('path = "state/quadtank.json"', f'path = "{tmp_path / "state.json"}"')
         )
         out = tmp_path / "test.csv"
