@@ -13,6 +13,9 @@
 ``apc-gateway historian``         record every loop's telemetry and events (SQLite, PostgreSQL)
 ``apc-gateway export SITE/LOOP``  a loop's history as a data file (CSV with units)
 ``apc-gateway simulate``          offline closed loop against in-process plant models
+``apc-gateway steptest LOOP``     step test of a loop's inputs in TEST mode, to a data file
+``apc-gateway identify DATA``     fit the loop's model to a data file; --write the prior
+``apc-gateway record SITE/LOOP``  a running loop's telemetry to a data file
 ``apc-gateway bench controller``  time one adaptive MIMO-APC step (and a reference MPC)
 ``apc-gateway bench gateway``     gateway CPU per cycle beside the raw-client floor
 
@@ -168,6 +171,17 @@ def _build_parser() -> argparse.ArgumentParser:
     )
     tail.add_argument("--count", type=_positive_int, help="stop after this many records")
     tail.add_argument("--duration", type=_positive_float, help="stop after this many seconds")
+    tail_fmt = tail.add_mutually_exclusive_group()
+    tail_fmt.add_argument(
+        "--json", action="store_true", help="one JSON object a line (telemetry, events, alive)"
+    )
+    tail_fmt.add_argument(
+        "--csv",
+        action="store_true",
+        help="the telemetry of one loop (--site and --loop) as a data file on stdout "
+        "(docs/datafile.md; like 'record --out -')",
+    )
+    tail.add_argument("--config", metavar="FILE", help="zenoh client configuration (TLS, identity)")
 
     router = sub.add_parser(
         "router", help="a Zenoh router the gateways and the consoles connect to (the fleet)"
@@ -195,6 +209,9 @@ def _build_parser() -> argparse.ArgumentParser:
     from apc_gateway.historian.cli import add_historian_parsers
 
     add_historian_parsers(sub)
+    from apc_gateway.commissioning.cli import add_commissioning_parsers
+
+    add_commissioning_parsers(sub)
 
     sim = sub.add_parser(
         "simulate",
@@ -208,10 +225,12 @@ def _build_parser() -> argparse.ArgumentParser:
     )
     sim.add_argument(
         "--plant",
-        choices=("quadtank", "drone", "arx", "all"),
+        type=_plant_choice,
         default=None,
-        help="plant model (with a loop file: quadtank or drone, default the scenario's; "
-        "without: drone, arx or all)",
+        metavar="PLANT",
+        help="plant model. With a loop file: quadtank or drone (default the scenario's), "
+        "identified (the loop file's [controller.prior] as the plant) or arx:MODEL.toml (an "
+        "ARX model file, e.g. a pessimistic one); without: drone, arx or all",
     )
     sim.add_argument(
         "--scenario", help="shipped scenario name (apc_gateway/scenarios/NAME.toml) or a file"
@@ -300,6 +319,16 @@ def _build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _plant_choice(text: str) -> str:
+    if text in ("quadtank", "drone", "arx", "all", "identified"):
+        return text
+    if text.startswith("arx:") and len(text) > 4:
+        return text
+    raise argparse.ArgumentTypeError(
+        f"{text!r}: expected quadtank, drone, arx, all, identified or arx:MODEL.toml"
+    )
+
+
 def _cmd_simulate_config(args: argparse.Namespace) -> int:
     import asyncio
 
@@ -320,15 +349,42 @@ def _cmd_simulate_config(args: argparse.Namespace) -> int:
             print(line, file=sys.stderr)
         return 2
     plant = args.plant or scenario.plant
-    if plant != scenario.plant:
+    model = None
+    notes: list[str] = []
+    linear = plant == "identified" or plant.startswith("arx:")
+    if linear:
+        from apc_gateway.offline.loop_sim import arx_plant_for
+
+        try:
+            model = arx_plant_for(
+                cfg,
+                "identified" if plant == "identified" else plant[4:],
+                noise_std=scenario.noise_std if plant == "identified" else None,
+                seed=scenario.seed,
+            )
+        except ValueError as exc:
+            print(f"apc-gateway simulate: {exc}", file=sys.stderr)
+            return 2
+        valves = [ev for ev in scenario.events if ev.flow_ratios]
+        if valves:  # a linear model has no valves: the scenario's other events still apply
+            scenario = scenario.model_copy(
+                update={"events": [ev for ev in scenario.events if not ev.flow_ratios]}
+            )
+            notes.append(f"{len(valves)} flow-ratio event(s) left out: the plant is a linear model")
+    elif plant != scenario.plant:
         print(
             f"apc-gateway simulate: --plant {plant} does not match scenario "
             f"{scenario.name!r}, which is for the {scenario.plant}",
             file=sys.stderr,
         )
         return 2
+    if cfg.controller.prior is None and any(ev.mode == "AUTO" for ev in scenario.events):
+        notes.append(
+            "the loop file has no [controller.prior]: AUTO is refused (apc-gateway steptest, "
+            "then apc-gateway identify --write)"
+        )
     try:
-        result, loop = asyncio.run(simulate_loop(cfg, scenario))
+        result, loop = asyncio.run(simulate_loop(cfg, scenario, model))
     except ValueError as exc:  # e.g. the loop file's signals do not fit the plant
         print(f"apc-gateway simulate: {exc}", file=sys.stderr)
         return 2
@@ -336,7 +392,8 @@ def _cmd_simulate_config(args: argparse.Namespace) -> int:
     report = {
         "config": str(args.config),
         "scenario": scenario.name,
-        "plant": scenario.plant,
+        "plant": plant,
+        "notes": notes,
         "duration_s": scenario.duration_s,
         "sample_time_s": result.sample_time,
         "final_mode": loop.status.mode.name,
@@ -368,7 +425,7 @@ def _cmd_simulate_config(args: argparse.Namespace) -> int:
         print(json.dumps(report))
         return 0
     print(
-        f"{args.config} on {scenario.plant}, scenario {scenario.name!r}: "
+        f"{args.config} on {plant}, scenario {scenario.name!r}: "
         f"{len(result.t)} cycles of {result.sample_time:g} s, final mode "
         f"{loop.status.mode.name}, covariance resets {result.resets}"
     )
@@ -379,6 +436,8 @@ def _cmd_simulate_config(args: argparse.Namespace) -> int:
             f"  {row.name:8s} {row.ise:10.4f} {row.iae:10.4f} {row.itae:11.3f} "
             f"{row.overshoot_pct:12.3f} {row.final_error:10.2e}"
         )
+    for note in notes:
+        print(f"note: {note}")
     if args.report is not None:
         print(f"report written to {report['report']}")
     return 0
@@ -583,6 +642,12 @@ def _cmd_run(args: argparse.Namespace) -> int:
     from apc_gateway.config.checks import conflicts, errors_for
 
     problems = [e for sp in specs for e in errors_for(sp.config, path=sp.path)]
+    problems += [
+        f"{sp.path}: controller.prior: missing: the loop has no model to control with "
+        "(apc-gateway steptest, then apc-gateway identify --write; docs/commissioning.md)"
+        for sp in specs
+        if sp.config.controller.prior is None
+    ]
     problems += conflicts([(sp.config, sp.path) for sp in specs]) + _preflight(specs)
     if problems:
         for line in problems:
@@ -701,19 +766,41 @@ def _cmd_router(args: argparse.Namespace) -> int:
 def _cmd_tail(args: argparse.Namespace) -> int:
     import asyncio
 
+    if args.csv:
+        from apc_gateway.console.cli import record_to
+
+        if args.site is None or args.loop is None:
+            print("apc-gateway tail: --csv needs --site and --loop (one loop)", file=sys.stderr)
+            return 2
+        args.timeout = None
+        code, stats = record_to("tail", args, args.site, args.loop, sys.stdout, wildcard=False)
+        return code if stats is None else (0 if not stats.missed else 1)
+
     from apc_gateway.telemetry.tail import tail
     from apc_gateway.telemetry.zenoh_sink import ZenohSettings
 
     try:
+        default = [] if args.config else ["tcp/127.0.0.1:7447"]
         settings = ZenohSettings(
-            mode="client", connect=tuple(args.connect or ["tcp/127.0.0.1:7447"]), listen=()
+            mode="client",
+            connect=tuple(args.connect or default),
+            listen=(),
+            config_file=args.config,
         )
     except ValueError as exc:
         print(f"apc-gateway tail: --connect: {exc}", file=sys.stderr)
         return 2
     try:
         return asyncio.run(
-            tail(settings, args.site, args.loop, max_records=args.count, duration=args.duration)
+            tail(
+                settings,
+                args.site,
+                args.loop,
+                max_records=args.count,
+                duration=args.duration,
+                json_lines=args.json,
+                out=sys.stdout,
+            )
         )
     except KeyboardInterrupt:
         return 0
@@ -913,13 +1000,18 @@ def main(argv: Sequence[str] | None = None) -> int:
             historian_cli.run_historian if args.command == "historian" else historian_cli.run_export
         )
         return run(args)
-    if args.command in ("cmd", "status", "events"):
+    if args.command in ("steptest", "identify"):
+        from apc_gateway.commissioning import cli as commissioning_cli
+
+        return getattr(commissioning_cli, f"run_{args.command}")(args)
+    if args.command in ("cmd", "status", "events", "record"):
         from apc_gateway.console import cli as console_cli
 
         return {
             "cmd": console_cli.run_cmd,
             "status": console_cli.run_status,
             "events": console_cli.run_events,
+            "record": console_cli.run_record,
         }[args.command](args)
     if args.command in commands:
         return commands[args.command](args)

@@ -297,8 +297,8 @@ CASES = [
         ERROR,
         [
             (
-                "mode.codes: MONITOR = 0, MANUAL = 1, AUTO = 70000, HOLD = 3 do not fit the "
-                "uint16 mode.modbus (needs raw 0..70000; a uint16 holds 0..65535)"
+                "mode.codes: MONITOR = 0, MANUAL = 1, AUTO = 70000, HOLD = 3, TEST = 4 do not fit "
+                "the uint16 mode.modbus (needs raw 0..70000; a uint16 holds 0..65535)"
             )
         ],
         id="mode_code_70000",
@@ -309,8 +309,9 @@ CASES = [
         ERROR,
         [
             (
-                "mode.codes: MONITOR = 0, MANUAL = 1, AUTO = 2, HOLD = 3 do not fit the uint16 "
-                "mode.modbus (needs raw 0..1 with scale 3, offset 0: not whole numbers)"
+                "mode.codes: MONITOR = 0, MANUAL = 1, AUTO = 2, HOLD = 3, TEST = 4 do not fit "
+                "the uint16 mode.modbus (needs raw 0..1.33333 with scale 3, offset 0: not whole "
+                "numbers)"
             )
         ],
         id="mode_code_fraction_scale",
@@ -1052,6 +1053,9 @@ def test_a_dangerous_file_is_refused_or_warned_about(
 def test_shipped_loop_files_warn_only_where_they_are_risky(capsys):
     for path in sorted(CONFIGS.glob("*.toml")):
         lines = warnings_for(load_loop_config(path), path=path)
+        if path.name.startswith("mixer-"):  # loops before commissioning: no model yet
+            assert len(lines) == 1 and "controller.prior: none yet" in lines[0], path.name
+            continue
         assert lines == [], path.name
 
 
