@@ -47,7 +47,7 @@ class ScenarioInfo:
     command : {"simulate", "bench quality"}
         The command that runs it.
     plant : str
-        ``quadtank`` or ``drone``.
+        ``quadtank``, ``drone`` or ``arx``.
     run_s : float
         Wall-clock run time in seconds, measured on the 2-core development VM (start-up
         included; ``nmp-johansson-plus`` from the benchmark's documentation); a guide,
@@ -91,6 +91,13 @@ CATALOG: Final[tuple[ScenarioInfo, ...]] = (
         "drone",
         2,
         "drone: our four-waypoint flight, 12 s each",
+    ),
+    ScenarioInfo(
+        "mixer-steps",
+        "simulate",
+        "arx",
+        2,
+        "2x3 mixer (an ARX model as the plant: --plant arx:FILE or identified)",
     ),
     ScenarioInfo(
         "drone-waypoints",
