@@ -15,11 +15,11 @@ def test_the_floor_sends_the_requests_of_a_gateway_cycle_in_each_layout() -> Non
     three = cycle_requests("3req")
     assert [(r["fc"], r["address"], r["count"]) for r in three] == [
         (3, 100, 11),  # mode, heartbeat, commands, setpoints, ack
-        (4, 4, 8),  # y1, y2 and the applied commands
+        (4, 2, 10),  # the plant clock, y1, y2 and the applied commands
         (16, 101, 5),  # heartbeat + v1 + v2 (the mode register only when asserted)
     ]
     two = cycle_requests("fc23")
-    assert [(r["fc"], r["address"], r["count"]) for r in two] == [(4, 4, 8), (23, 101, 11)]
+    assert [(r["fc"], r["address"], r["count"]) for r in two] == [(4, 2, 10), (23, 101, 11)]
     assert two[1]["read"] == 100 and two[1]["regs"] == three[2]["regs"]
     (one,) = cycle_requests("1req")
     assert (one["fc"], one["read"], one["count"], one["address"]) == (23, 100, 20, 101)
