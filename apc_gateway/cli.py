@@ -12,6 +12,8 @@
 ``apc-gateway events [SITE/LOOP]`` recent events the gateways still buffer
 ``apc-gateway historian``         record every loop's telemetry and events (SQLite, PostgreSQL)
 ``apc-gateway export SITE/LOOP``  a loop's history as a data file (CSV with units)
+``apc-gateway hmi``               the web HMI (overview, faceplates, alarms, audit log)
+``apc-gateway hmi-user add NAME`` the HMI's users file (roles, hashed passwords)
 ``apc-gateway simulate``          offline closed loop against in-process plant models
 ``apc-gateway steptest LOOP``     step test of a loop's inputs in TEST mode, to a data file
 ``apc-gateway identify DATA``     fit the loop's model to a data file; --write the prior
@@ -29,8 +31,11 @@ import argparse
 import json
 import logging
 import sys
+import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
+
+from apc_gateway.scenarios import help_epilog, names_for, unknown_scenario_message
 
 __all__ = ["main"]
 
@@ -209,6 +214,9 @@ def _build_parser() -> argparse.ArgumentParser:
     from apc_gateway.historian.cli import add_historian_parsers
 
     add_historian_parsers(sub)
+    from apc_gateway.hmi.cli import add_hmi_parsers
+
+    add_hmi_parsers(sub)
     from apc_gateway.commissioning.cli import add_commissioning_parsers
 
     add_commissioning_parsers(sub)
@@ -216,6 +224,8 @@ def _build_parser() -> argparse.ArgumentParser:
     sim = sub.add_parser(
         "simulate",
         help="offline closed loop: a loop file against an in-process plant model",
+        epilog=help_epilog(),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     sim.add_argument(
         "config",
@@ -233,7 +243,9 @@ def _build_parser() -> argparse.ArgumentParser:
         "ARX model file, e.g. a pessimistic one); without: drone, arx or all",
     )
     sim.add_argument(
-        "--scenario", help="shipped scenario name (apc_gateway/scenarios/NAME.toml) or a file"
+        "--scenario",
+        metavar="NAME",
+        help="a simulate scenario of the list below, or a scenario file (.toml)",
     )
     sim.add_argument("--report", type=Path, help="write a Markdown report and a PNG plot here")
     sim.add_argument("--json", action="store_true", help="print one JSON object")
@@ -244,7 +256,12 @@ def _build_parser() -> argparse.ArgumentParser:
     ctrl.add_argument("--samples", type=_positive_int, default=5000, help="timed steps per case")
     ctrl.add_argument("--no-mpc", action="store_true", help="skip the OSQP reference MPC")
     ctrl.add_argument("--json", action="store_true", help="print one JSON object")
-    quality = bsub.add_parser("quality", help="control quality against the baselines")
+    quality = bsub.add_parser(
+        "quality",
+        help="control quality against the baselines",
+        epilog=help_epilog(),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     quality.add_argument("--json", action="store_true", help="print one JSON object")
     quality.add_argument(
         "--write-results",
@@ -262,7 +279,8 @@ def _build_parser() -> argparse.ArgumentParser:
         "--scenario",
         action="append",
         metavar="NAME",
-        help="run only this scenario (repeatable; default all; the sweep then needs --draws)",
+        help="run only this bench quality scenario of the list below (repeatable; default "
+        "all; the sweep then needs --draws)",
     )
     quality.add_argument(
         "--draws",
@@ -340,6 +358,11 @@ def _cmd_simulate_config(args: argparse.Namespace) -> int:
 
     if args.scenario is None:
         print("apc-gateway simulate: a loop file needs --scenario NAME", file=sys.stderr)
+        return 2
+    is_file = args.scenario.endswith(".toml") or Path(args.scenario).exists()
+    if not is_file and args.scenario not in names_for("simulate"):
+        message = unknown_scenario_message(args.scenario, "simulate")
+        print(f"apc-gateway simulate: {message}", file=sys.stderr)
         return 2
     try:
         cfg = load_loop_config(args.config)
@@ -568,6 +591,11 @@ def _cmd_certs(args: argparse.Namespace) -> int:
             days=args.days,
             overwrite=args.force,
         )
+    except FileExistsError as exc:
+        there = next((p for p in (args.cert, args.key) if p.exists()), None)
+        message = f"{there} exists (add --force to replace it)" if there else str(exc)
+        print(f"apc-gateway certs: {message}", file=sys.stderr)
+        return 2
     except (OSError, ValueError) as exc:
         print(f"apc-gateway certs: {exc}", file=sys.stderr)
         return 2
@@ -850,11 +878,8 @@ def _cmd_bench_quality(args: argparse.Namespace) -> int:
 
     unknown = [n for n in args.scenario or () if n not in SCENARIOS]
     if unknown:
-        print(
-            f"apc-gateway bench quality: --scenario: unknown {', '.join(unknown)}; "
-            f"known: {', '.join(SCENARIOS)}",
-            file=sys.stderr,
-        )
+        message = unknown_scenario_message(unknown[0], "bench quality")
+        print(f"apc-gateway bench quality: {message}", file=sys.stderr)
         return 2
     scenarios = list(dict.fromkeys(args.scenario)) if args.scenario else None
     try:  # fail before the long run, not after it
@@ -867,7 +892,14 @@ def _cmd_bench_quality(args: argparse.Namespace) -> int:
         return 2
     traces: dict | None = {} if args.report is not None else None
     details: dict = {}
-    result = run_quality(scenarios, robustness_draws=args.draws, traces=traces, details=details)
+    started = time.monotonic()
+
+    def progress(line: str) -> None:
+        print(f"[{time.monotonic() - started:6.0f} s] {line}", file=sys.stderr, flush=True)
+
+    result = run_quality(
+        scenarios, robustness_draws=args.draws, traces=traces, details=details, progress=progress
+    )
     markdown = render_results_md(result, details)
     try:
         if args.report is not None and traces is not None:
@@ -1000,6 +1032,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             historian_cli.run_historian if args.command == "historian" else historian_cli.run_export
         )
         return run(args)
+    if args.command in ("hmi", "hmi-user"):
+        from apc_gateway.hmi import cli as hmi_cli
+
+        return (hmi_cli.run_hmi if args.command == "hmi" else hmi_cli.run_hmi_user)(args)
     if args.command in ("steptest", "identify"):
         from apc_gateway.commissioning import cli as commissioning_cli
 

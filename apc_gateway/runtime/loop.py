@@ -45,6 +45,7 @@ from .plan import SignalPlan
 from .reporting import snapshot, telemetry_record
 from .schedule import PeriodicSchedule
 from .setpoints import Setpoints
+from .speed_check import MIN_WINDOW_S, SpeedCheck
 from .test_mode import TestMode, TestProgramme
 
 __all__ = ["ControlLoop", "LoopStatus"]
@@ -99,6 +100,10 @@ class ControlLoop:
     phase : float
         Delay of the first deadline as a fraction of the period, in ``[0, 1)``, so that
         many loops in one process spread their requests over the period.
+    check_speed : bool
+        Read the plant's clock (``[plant] time_modbus``/``time_node``, when the loop file
+        names one) and warn when it runs at another speed than `speed` (the service does;
+        off by default, so an injected clock or a test double never trips it).
     test : TestProgramme, optional
         A step test: TEST can then be granted (:mod:`apc_gateway.runtime.test_mode`).
         Without one TEST is refused.
@@ -115,6 +120,7 @@ class ControlLoop:
         state_path: Path | None = None,
         on_cycle: Callable[[LoopStatus], None] | None = None,
         phase: float = 0.0,
+        check_speed: bool = False,
         test: TestProgramme | None = None,
     ) -> None:
         if not (math.isfinite(speed) and speed > 0):
@@ -128,7 +134,7 @@ class ControlLoop:
         self.clock = clock or MonotonicClock()
         self.speed = float(speed)
         self.wall_period = config.period_s / self.speed
-        self.plan = SignalPlan.from_config(config)
+        self.plan = SignalPlan.from_config(config, plant_time=check_speed)
         if state_path is None and config.persistence.path is not None:
             state_path = Path(config.persistence.path)
         self.phase = phase
@@ -157,6 +163,7 @@ class ControlLoop:
         )
         self._heartbeat = 0
         self._ack_seen: float | None = None
+        self._speed_check = SpeedCheck(self.speed, max(MIN_WINDOW_S, 3 * self.wall_period))
         self._resync = 0
         self._gap = True  # the controller's histories must restart from measured data
         self._coasted = np.zeros(len(config.outputs), dtype=int)
@@ -333,6 +340,7 @@ class ControlLoop:
             return
         writes: dict[str, float] = {}
         self._handle_ack(reading, writes)
+        self._check_speed(reading)
         y, bad = self._validate(reading)
         good = not bad.any()
         self._handle_mode_register(reading, good)
@@ -383,6 +391,25 @@ class ControlLoop:
         # the histories restart from measured data
         self._gap = True
         self.status.inputs_good = False
+
+    def _check_speed(self, reading: Reading) -> None:
+        """Warn (log and event) when the plant's clock disagrees with ``--speed``."""
+        if self.plan.plant_time is None:
+            return
+        sample = reading.get(self.plan.plant_time)
+        if sample.quality is not Quality.GOOD:
+            return
+        message = self._speed_check.feed(reading.finished, sample.value)
+        if message is None:
+            return
+        mismatch = self._speed_check.mismatch
+        (_log.warning if mismatch else _log.info)("%s: %s", self.name, message)
+        self.event(
+            "speed_mismatch" if mismatch else "speed_match",
+            "warning" if mismatch else "info",
+            message,
+            {"speed": self.speed, "plant_speed": self._speed_check.measured},
+        )
 
     def _handle_ack(self, reading: Reading, writes: dict[str, float]) -> None:
         """An HMI acknowledgement: a change of the ack register to a non-zero value."""
