@@ -74,6 +74,21 @@ class ControllerStateMixin:
             dead_zone=tuple(float(v) for v in self._gate.error_band) if self._gate else (),
         )
 
+    def health(self) -> tuple[np.ndarray, float, int]:
+        """The per-cycle model health without a :attr:`diagnostics` snapshot.
+
+        Returns
+        -------
+        prediction_error : ndarray, shape (r,)
+            A-priori one-step prediction error of the last sample (a copy).
+        trace_p : float
+            Trace of the estimator's covariance.
+        resets : int
+            Covariance resets so far.
+        """
+        est = self._mrls
+        return np.array(est.last_error, dtype=float), float(est.trace), int(est.resets)
+
     def begin_bumpless_transfer(self, samples: int) -> None:
         """Make the switch to automatic bumpless.
 

@@ -34,12 +34,12 @@ def telemetry_record(loop: ControlLoop, have_reading: bool) -> CycleRecord:
     """
     st = loop.status
     ctrl = loop.controller
-    diag = ctrl.diagnostics if ctrl is not None else None
     outputs = loop.plan.outputs
-    if diag is not None:
-        errors = {k: _num(v) for k, v in zip(outputs, diag.prediction_error, strict=True)}
+    if ctrl is not None:  # not ctrl.diagnostics: that snapshot is too dear for every cycle
+        error, trace_p, resets = ctrl.health()
+        errors = {k: _num(v) for k, v in zip(outputs, error.tolist(), strict=True)}
     else:
-        errors = {}
+        trace_p, resets, errors = None, 0, {}
     return CycleRecord(
         time=loop.clock.wall(),
         cycle=st.cycles,
@@ -49,12 +49,12 @@ def telemetry_record(loop: ControlLoop, have_reading: bool) -> CycleRecord:
         u={k: _num(v) for k, v in st.u.items()},
         quality=dict(st.quality) if have_reading else dict.fromkeys(outputs, "BAD"),
         prediction_error=errors,
-        trace_p=_num(diag.trace_p) if diag else None,
-        resets=int(diag.resets) if diag else 0,
+        trace_p=_num(trace_p),
+        resets=resets,
         latency_ms=max(0.0, float(st.latency_ms)),
         overruns=int(st.overruns),
         noise_std=(
-            {k: _num(v) for k, v in zip(outputs, ctrl.noise_std, strict=True)}
+            {k: _num(v) for k, v in zip(outputs, ctrl.noise_std.tolist(), strict=True)}
             if ctrl is not None
             else {}
         ),
