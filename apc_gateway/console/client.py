@@ -72,6 +72,14 @@ _ANSWERS: Final = {
 }
 
 
+def _order(record: Mapping[str, Any]) -> tuple[float, int]:
+    """Sort key of a replayed event: time, seq (a malformed one sorts first)."""
+    t, seq = record.get("time"), record.get("seq")
+    ok_t = isinstance(t, int | float) and not isinstance(t, bool)
+    ok_seq = isinstance(seq, int) and not isinstance(seq, bool)
+    return (float(t) if ok_t else 0.0, seq if ok_seq else 0)  # type: ignore[arg-type]
+
+
 class ConsoleError(RuntimeError):
     """No gateway could be reached or asked (the message says which and why)."""
 
@@ -252,7 +260,7 @@ class Console:
         except TelemetryError as exc:
             raise ConsoleError(str(exc)) from None
         records = [r for rep in replays for r in rep.records]
-        return sorted(records, key=lambda r: (r.get("time", 0.0), r.get("seq", 0)))
+        return sorted(records, key=_order)
 
     def watch(
         self,
@@ -294,7 +302,10 @@ class Console:
             if not isinstance(record, dict):
                 return
             if stream == "events":
-                key = (str(record.get("site")), str(record.get("loop")), int(record.get("seq", -1)))
+                seq = record.get("seq", -1)
+                if isinstance(seq, bool) or not isinstance(seq, int):
+                    return  # not a gateway's event (they all have an integer seq)
+                key = (str(record.get("site")), str(record.get("loop")), seq)
                 if key in seen:
                     return
                 seen.add(key)

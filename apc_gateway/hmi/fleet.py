@@ -28,16 +28,21 @@ from apc_gateway.console.client import CommandResult, Console, ConsoleError
 from apc_gateway.console.fabric import Subscription
 from apc_gateway.telemetry.audit_records import audit_record
 
+from .ingress import RejectedError, check_names, clean_record, clean_state
 from .journal import Journal, alarm_id, is_alarm
 
-__all__ = ["EVENTS_PER_LOOP", "FleetHub", "Listener", "LoopView", "summary"]
+__all__ = ["EVENTS_PER_LOOP", "MAX_LOOPS", "FleetHub", "Listener", "LoopView", "summary"]
 
 _log = logging.getLogger(__name__)
 
 EVENTS_PER_LOOP: Final = 500
 """Events the hub keeps per loop (the alarm list, the faceplate's event list)."""
 
+MAX_LOOPS: Final = 5000
+"""Loops the hub keeps at most (a peer inventing names must not exhaust the memory)."""
+
 _OVERVIEW_EVERY_S: Final = 0.5
+_REJECT_LOG_EVERY_S: Final = 60.0
 
 
 @dataclass
@@ -125,10 +130,14 @@ class Listener:
         event, every HMI audit record).
     maxsize : int
         Messages kept for a slow browser; the oldest are dropped.
+    owner : str
+        The session the stream belongs to (streams per session are limited).
     """
 
-    def __init__(self, site: str | None, loop: str | None, maxsize: int = 2000) -> None:
-        self.site, self.loop = site, loop
+    def __init__(
+        self, site: str | None, loop: str | None, maxsize: int = 2000, owner: str = ""
+    ) -> None:
+        self.site, self.loop, self.owner = site, loop, owner
         self.queue: asyncio.Queue[tuple[str, Any] | None] = asyncio.Queue(maxsize)
         self.dropped = 0
         self._sent: dict[tuple[str, str], float] = {}
@@ -211,6 +220,8 @@ class FleetHub:
         self._task: asyncio.Task[None] | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
         self._stopping = False
+        self.rejected = 0
+        self._reject_logged: dict[str, float] = {}
 
     # -------------------------------------------------------------- lifetime
     async def start(self) -> None:
@@ -244,18 +255,19 @@ class FleetHub:
                 await asyncio.sleep(self.retry_s)
                 continue
             self.console = console
-        try:
-            self._sub = await asyncio.to_thread(
-                self.console.watch,
-                None,
-                None,
-                self._from_zenoh,
-                replay_events=256,
-                on_alive=self._alive_from_zenoh,
-            )
-        except ConsoleError as exc:
-            self._set_fabric(f"cannot watch the loops: {exc}")
-            raise
+        while self._sub is None:
+            try:
+                self._sub = await asyncio.to_thread(
+                    self.console.watch,
+                    None,
+                    None,
+                    self._from_zenoh,
+                    replay_events=256,
+                    on_alive=self._alive_from_zenoh,
+                )
+            except Exception as exc:  # a ConsoleError, or a peer's malformed replay
+                self._set_fabric(f"cannot watch the loops: {str(exc)[:200]}")
+                await asyncio.sleep(self.retry_s)
         self._set_fabric("connected")
         while True:
             await self.refresh_states()
@@ -281,8 +293,17 @@ class FleetHub:
             return
         now = time.time()
         for reply in replies:
+            try:
+                check_names(reply.site, reply.loop)
+                state = None if reply.state is None else clean_state(reply.state)
+            except RejectedError as exc:
+                self._reject("state", reply.site, reply.loop, exc)
+                continue
             view = self._view(reply.site, reply.loop)
-            view.state, view.state_error, view.state_time = reply.state, reply.error, now
+            if view is None:
+                continue
+            view.state, view.state_time = state, now
+            view.state_error = str(reply.error)[:500]
             if reply.state is not None and not view.alive:
                 view.alive = True  # answered: alive even if the token was missed
             self._broadcast_state(view)
@@ -300,14 +321,45 @@ class FleetHub:
             with contextlib.suppress(RuntimeError):
                 loop.call_soon_threadsafe(self._on_alive, site, loop_name, alive)
 
-    def _view(self, site: str, loop: str) -> LoopView:
+    def _view(self, site: str, loop: str) -> LoopView | None:
+        """The view of site/loop (created), or ``None`` beyond :data:`MAX_LOOPS`."""
         view = self.views.get((site, loop))
         if view is None:
+            if len(self.views) >= MAX_LOOPS:
+                self._reject("loop", site, loop, RejectedError(f"more than {MAX_LOOPS} loops"))
+                return None
             view = self.views[(site, loop)] = LoopView(site, loop)
         return view
 
+    def _reject(self, what: str, site: Any, loop: Any, exc: Exception) -> None:
+        """Count a rejected record; one log line per kind of trouble and minute."""
+        self.rejected += 1
+        reason = str(exc)
+        now = time.monotonic()
+        if now - self._reject_logged.get(reason, -1e9) < _REJECT_LOG_EVERY_S:
+            return
+        if len(self._reject_logged) > 1000:
+            self._reject_logged.clear()
+        self._reject_logged[reason] = now
+        _log.warning(
+            "ignoring a %s from the fabric (%r/%r): %s (%d ignored so far; the same reason "
+            "is logged once a minute)",
+            what,
+            str(site)[:80],
+            str(loop)[:80],
+            reason,
+            self.rejected,
+        )
+
     def _on_alive(self, site: str, loop: str, alive: bool) -> None:
+        try:
+            check_names(site, loop)
+        except RejectedError as exc:
+            self._reject("liveliness token", site, loop, exc)
+            return
         view = self._view(site, loop)
+        if view is None:
+            return
         view.alive = alive
         for listener in list(self.listeners):
             if listener.wants(site, loop):
@@ -315,10 +367,16 @@ class FleetHub:
         self._broadcast_summary(view, force=True)
 
     def _on_record(self, stream: str, record: dict[str, Any]) -> None:
-        site, loop = str(record.get("site", "")), str(record.get("loop", ""))
-        if not site or not loop:
+        try:
+            record = clean_record(stream, record)
+        except RejectedError as exc:
+            named = record if isinstance(record, dict) else {}
+            self._reject(f"{stream} record", named.get("site"), named.get("loop"), exc)
             return
+        site, loop = record["site"], record["loop"]
         view = self._view(site, loop)
+        if view is None:
+            return
         if stream == "telemetry":
             view.telemetry = record
             view.alive = True
@@ -384,9 +442,9 @@ class FleetHub:
             if listener.overview:
                 listener.put("audit", dict(record))
 
-    def listen(self, site: str | None, loop: str | None) -> Listener:
-        """A new stream (remove it with :meth:`unlisten`)."""
-        listener = Listener(site, loop)
+    def listen(self, site: str | None, loop: str | None, owner: str = "") -> Listener:
+        """A new stream of session `owner` (remove it with :meth:`unlisten`)."""
+        listener = Listener(site, loop, owner=owner)
         self.listeners.add(listener)
         listener.put("fabric", {"status": self.fabric_status})
         return listener
