@@ -297,8 +297,8 @@ class Console:
         def deliver(stream: str, payload: bytes) -> None:
             try:
                 record = json.loads(payload)
-            except (UnicodeDecodeError, json.JSONDecodeError):
-                return
+            except (UnicodeDecodeError, json.JSONDecodeError, RecursionError):
+                return  # not a record (RecursionError: nested thousands of levels deep)
             if not isinstance(record, dict):
                 return
             if stream == "events":

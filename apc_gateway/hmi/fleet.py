@@ -539,4 +539,11 @@ class FleetHub:
         except Exception as exc:  # a TelemetryError of the session
             _log.warning("telemetry replay of %s/%s failed: %s", site, loop, exc)
             return []
-        return [r for rep in replays for r in rep.records]
+        out = []
+        for rep in replays:
+            for record in rep.records:
+                try:
+                    out.append(clean_record("telemetry", record))
+                except RejectedError as exc:
+                    self._reject("replayed telemetry record", site, loop, exc)
+        return out
