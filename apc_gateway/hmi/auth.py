@@ -229,7 +229,21 @@ border-radius:4px;background:#3d7be0;color:#fff;font-weight:600;cursor:pointer}
 
 
 def _safe_next(target: str | None) -> str:
-    if not target or not target.startswith("/") or target.startswith("//") or "\\" in target:
+    """`target` if it is a path of this site, else ``/`` (no open redirect).
+
+    Only ``/`` followed by printable ASCII without a backslash or a space, never
+    ``//``: browsers drop tabs and newlines in a URL, read a backslash as a slash and
+    ``//host`` as another site.
+    """
+    if (
+        not target
+        or len(target) > 2000
+        or not target.startswith("/")
+        or any(not 0x21 <= ord(c) < 0x7F or c == "\\" for c in target)
+    ):
+        return "/"
+    parts = urlsplit(target)
+    if parts.scheme or parts.netloc or target.startswith("//"):
         return "/"
     return target
 
@@ -287,13 +301,13 @@ async def login(request: Request) -> Response:
         return login_page(request, "The login form expired: please try again.", 403)
     name, password = form.get("user", "")[:64], form.get("password", "")[:1024]
     peer = _peer(request)
-    keys = (f"user:{name}", f"peer:{peer}")
-    wait = ctx.throttle.wait_s(*keys)
+    user_key, peer_key = f"user:{name}", f"peer:{peer}"
+    wait = ctx.throttle.begin(user_key, peer_key)  # counted as a failure until it succeeds
     if wait > 0:
-        return login_page(request, f"Too many failed logins: wait {wait:.0f} s.", 429)
+        return login_page(request, f"Too many failed logins: wait {max(1.0, wait):.0f} s.", 429)
     user = await asyncio.to_thread(ctx.users.verify, name, password)
     if user is None:
-        ctx.throttle.failed(*keys)
+        ctx.throttle.still_failed(user_key, peer_key)
         ctx.audit(
             "hmi_login_failed",
             f"{name[:32] or '?'} from {peer}",
@@ -302,7 +316,8 @@ async def login(request: Request) -> Response:
             reason="wrong user name or password",
         )
         return login_page(request, "Wrong user name or password.", 401)
-    ctx.throttle.succeeded(*keys)
+    ctx.throttle.succeeded(user_key, begun=(peer_key,))
+    ctx.sessions.end(request.cookies.get(SESSION_COOKIE))  # a session from before: over
     session = ctx.sessions.create(user.name, peer)
     ctx.audit("hmi_login", f"{user.name}@hmi", "login", new=user.role, reason=f"from {peer}")
     response = RedirectResponse(_safe_next(form.get("next")), status_code=303)

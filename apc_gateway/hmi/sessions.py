@@ -176,12 +176,14 @@ class LoginThrottle:
 
     After `free` failures in a row for a name (or from an address), each further attempt
     must wait ``base_s * 2**(failures - free)`` seconds (at most `max_s`) after the last
-    failure; a success clears the name's count.
+    failure; a success clears the name's count (not the address's: logging in to one's
+    own account must not reset the lock-out of an address that guesses other users'
+    passwords). Failures are forgotten `forget_s` after the last one.
 
     Parameters
     ----------
     free : int
-    base_s, max_s : float
+    base_s, max_s, forget_s : float
     clock : callable
     """
 
@@ -191,38 +193,80 @@ class LoginThrottle:
         free: int = 5,
         base_s: float = 2.0,
         max_s: float = 300.0,
+        forget_s: float = 3600.0,
         clock: Callable[[], float] = time.monotonic,
     ) -> None:
-        self.free, self.base_s, self.max_s = free, base_s, max_s
+        self.free, self.base_s, self.max_s, self.forget_s = free, base_s, max_s, forget_s
         self._clock = clock
         self._lock = threading.Lock()
         self._fails: dict[str, tuple[int, float]] = {}
 
+    def _wait_locked(self, keys: tuple[str, ...], now: float) -> float:
+        worst = 0.0
+        for key in keys:
+            count, last = self._fails.get(key, (0, 0.0))
+            if count >= self.free and now - last <= self.forget_s:
+                # the exponent is capped: 2.0 ** 1100 would overflow after days of attempts
+                delay = min(self.max_s, self.base_s * 2.0 ** min(count - self.free, 64))
+                worst = max(worst, last + delay - now)
+        return max(0.0, worst)
+
     def wait_s(self, *keys: str) -> float:
         """Seconds before another attempt for these keys is allowed (0: now)."""
+        with self._lock:
+            return self._wait_locked(keys, self._clock())
+
+    def begin(self, *keys: str) -> float:
+        """Start an attempt: the wait (> 0: refused, nothing counted), or 0 and counted.
+
+        The attempt is counted as a failure *before* the password is checked, in the same
+        lock as the check of the wait: parallel requests cannot all pass the check while
+        the first ones are still being verified. :meth:`succeeded` takes it back.
+        """
         now = self._clock()
-        worst = 0.0
+        with self._lock:
+            wait = self._wait_locked(keys, now)
+            if wait > 0:
+                return wait
+            self._count_locked(keys, now)
+            return 0.0
+
+    def _count_locked(self, keys: tuple[str, ...], now: float) -> None:
+        if len(self._fails) > 10_000:  # a flood of names: forget the oldest half
+            for key in sorted(self._fails, key=lambda k: self._fails[k][1])[:5000]:
+                del self._fails[key]
+        for key in keys:
+            count, last = self._fails.get(key, (0, 0.0))
+            self._fails[key] = (count + 1 if now - last <= self.forget_s else 1, now)
+
+    def still_failed(self, *keys: str) -> None:
+        """An attempt :meth:`begin` counted has failed: its lock-out starts now."""
+        now = self._clock()
         with self._lock:
             for key in keys:
-                count, last = self._fails.get(key, (0, 0.0))
-                if count >= self.free:
-                    delay = min(self.max_s, self.base_s * 2 ** (count - self.free))
-                    worst = max(worst, last + delay - now)
-        return max(0.0, worst)
+                if key in self._fails:
+                    self._fails[key] = (self._fails[key][0], now)
 
     def failed(self, *keys: str) -> None:
         """Count a failed attempt for each key."""
-        now = self._clock()
         with self._lock:
-            if len(self._fails) > 10_000:  # a flood of names: forget the oldest half
-                for key in sorted(self._fails, key=lambda k: self._fails[k][1])[:5000]:
-                    del self._fails[key]
-            for key in keys:
-                count, _ = self._fails.get(key, (0, 0.0))
-                self._fails[key] = (count + 1, now)
+            self._count_locked(keys, self._clock())
 
-    def succeeded(self, *keys: str) -> None:
-        """Clear the counts of these keys."""
+    def succeeded(self, *keys: str, begun: tuple[str, ...] = ()) -> None:
+        """Clear the counts of `keys`; take back the attempt :meth:`begin` counted for `begun`.
+
+        Only the user name's count is cleared by a login: an address's failures stay, so
+        that logging in to one's own account does not reset the lock-out of an address
+        that guesses other users' passwords.
+        """
         with self._lock:
             for key in keys:
                 self._fails.pop(key, None)
+            for key in begun:
+                if key in keys or key not in self._fails:
+                    continue
+                count, last = self._fails[key]
+                if count <= 1:
+                    del self._fails[key]
+                else:
+                    self._fails[key] = (count - 1, last)
