@@ -56,12 +56,15 @@ from .fleet import FleetHub
 from .history import History, HistoryError, trend_point
 from .journal import alarm_id
 
-__all__ = ["MAX_STREAMS", "ROUTES", "build_app"]
+__all__ = ["MAX_STREAMS", "MAX_STREAMS_PER_SESSION", "ROUTES", "build_app"]
 
 _log = logging.getLogger(__name__)
 
 MAX_STREAMS: Final = 64
 """Open live streams at most (all browsers together)."""
+
+MAX_STREAMS_PER_SESSION: Final = 8
+"""Open live streams of one session at most (one user cannot take all of them)."""
 
 _KEEPALIVE_S: Final = 15.0
 _SECURITY_HEADERS: Final = [
@@ -164,7 +167,7 @@ async def static_file(request: Request) -> Response:
 # ------------------------------------------------------------------------ reads
 @api
 async def session_info(request: Request, who: Caller) -> Response:
-    """Who is logged in, with which role, and the CSRF token of the session."""
+    """Who is logged in, with which role, the session's CSRF token and open streams."""
     hub = _hub(request)
     return JSONResponse(
         {
@@ -173,6 +176,7 @@ async def session_info(request: Request, who: Caller) -> Response:
             "csrf": who.session.csrf,
             "fabric": hub.fabric_status,
             "history": _history(request).where,
+            "streams": sum(1 for x in hub.listeners if x.owner == who.session.id),
         }
     )
 
@@ -290,8 +294,11 @@ async def stream(request: Request, who: Caller) -> Response:
     hub = _hub(request)
     if len(hub.listeners) >= MAX_STREAMS:
         return _err(503, f"too many live streams open ({MAX_STREAMS})")
+    mine = sum(1 for x in hub.listeners if x.owner == who.session.id)
+    if mine >= MAX_STREAMS_PER_SESSION:
+        return _err(429, f"too many live streams of this session ({MAX_STREAMS_PER_SESSION})")
     sessions = request.app.state.auth.sessions
-    listener = hub.listen(site, loop)
+    listener = hub.listen(site, loop, owner=who.session.id)
 
     async def messages() -> AsyncIterator[bytes]:
         try:
@@ -309,7 +316,11 @@ async def stream(request: Request, who: Caller) -> Response:
                     yield b"event: end\ndata: {}\n\n"
                     return
                 kind, data = item
-                payload = json.dumps(data, separators=(",", ":"), allow_nan=False, default=str)
+                try:
+                    payload = json.dumps(data, separators=(",", ":"), allow_nan=False, default=str)
+                except (TypeError, ValueError, RecursionError) as exc:  # never ends the stream
+                    _log.warning("live stream: a %s message not sent: %s", kind, exc)
+                    continue
                 yield f"event: {kind}\ndata: {payload}\n\n".encode()
         finally:
             hub.unlisten(listener)

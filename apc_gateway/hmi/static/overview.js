@@ -3,6 +3,7 @@
 
 const rows = new Map();   // "site/loop" -> summary
 const alarms = new Map(); // alarm id -> decorated event
+const rowEls = new Map(); // "site/loop" -> its <tr> ("a-b"/"c" and "a"/"b-c" share an id)
 
 function key(site, loop) { return `${site}/${loop}`; }
 
@@ -26,7 +27,8 @@ function renderRow(s) {
     APC.el("td", { class: "num" }, values(s.u)),
     APC.el("td", { class: "dim updated", dataset: { time: s.time || "" } }, APC.clock(s.time)),
   );
-  const old = document.getElementById(tr.id);
+  const old = rowEls.get(id);
+  rowEls.set(id, tr);
   if (old) old.replaceWith(tr);
   else {
     const body = document.querySelector("#fleet tbody");
@@ -46,7 +48,7 @@ function renderAlarms() {
     "tr",
     { class: `alarm ${e.severity}`, dataset: { id: e.id } },
     APC.el("td", {}, APC.stamp(e.time)),
-    APC.el("td", {}, APC.el("a", { href: `/loop/${e.site}/${e.loop}` }, `${e.site}/${e.loop}`)),
+    APC.el("td", {}, APC.el("a", { href: `/loop/${encodeURIComponent(e.site)}/${encodeURIComponent(e.loop)}` }, `${e.site}/${e.loop}`)),
     APC.el("td", { class: `sev-${e.severity}` }, e.severity),
     APC.el("td", {}, e.kind),
     APC.el("td", {}, e.message),
