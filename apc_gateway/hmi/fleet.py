@@ -495,14 +495,35 @@ class FleetHub:
             now=now,
         )
         ack = {"id": key, "site": event.get("site"), "loop": event.get("loop"), "by": by}
+        self._on_loop(self._announce_ack, {**ack, "at": now}, record)
+        return record
+
+    def _announce_ack(self, ack: dict[str, Any], record: dict[str, Any]) -> None:
+        site, loop = str(ack["site"]), str(ack["loop"])
         for listener in list(self.listeners):
-            if listener.wants(str(event.get("site")), str(event.get("loop"))):
-                listener.put("ack", {**ack, "at": now})
+            if listener.wants(site, loop):
+                listener.put("ack", ack)
         self.broadcast_audit(record)
-        view = self.views.get((str(event.get("site")), str(event.get("loop"))))
+        view = self.views.get((site, loop))
         if view is not None:
             self._broadcast_summary(view, force=True)
-        return record
+
+    def _on_loop(self, fn: Callable[..., None], *args: Any) -> None:
+        """Call `fn` on the hub's asyncio loop: the streams' queues are not thread-safe.
+
+        :meth:`acknowledge` runs in a worker thread (its SQLite write); a queue's waiter
+        woken from there would wait for the loop's next unrelated event.
+        """
+        loop = self._loop
+        try:
+            running: asyncio.AbstractEventLoop | None = asyncio.get_running_loop()
+        except RuntimeError:
+            running = None
+        if loop is None or running is loop:
+            fn(*args)
+        else:
+            with contextlib.suppress(RuntimeError):  # the loop is closing
+                loop.call_soon_threadsafe(fn, *args)
 
     async def command(
         self,

@@ -519,3 +519,40 @@ def test_ingress_keeps_good_data():
     assert clean_state(_state("x"))["latched"] == {XSS: "nan"}
     with pytest.raises(RejectedError):
         clean_state({"latched": ["y1"]})
+
+
+def test_an_acknowledgement_from_a_worker_thread_reaches_the_streams_on_the_loop(tmp_path):
+    import asyncio
+
+    from apc_gateway.hmi.fleet import FleetHub, Listener
+    from apc_gateway.hmi.journal import Journal
+
+    journal = Journal(tmp_path / "hmi.sqlite")
+    hub = FleetHub((), None, journal)
+    threads: list[int] = []
+    put = Listener.put
+
+    def spy(self, kind, data):
+        threads.append(threading.get_ident())
+        put(self, kind, data)
+
+    async def scenario() -> tuple[str, int]:
+        hub._loop = asyncio.get_running_loop()
+        hub._on_record("events", _event("t1", 5))
+        listener = hub.listen("lab", "t1")
+        while not listener.queue.empty():
+            listener.queue.get_nowait()
+        Listener.put = spy  # type: ignore[method-assign]
+        try:
+            event = hub.find_event(next(iter(hub.views["lab", "t1"].event_ids)))
+            assert await asyncio.to_thread(hub.acknowledge, event, "ann@hmi") is not None
+            kind, _ = await asyncio.wait_for(listener.queue.get(), 30)
+        finally:
+            Listener.put = put  # type: ignore[method-assign]
+        return kind, threading.get_ident()
+
+    try:
+        kind, loop_thread = asyncio.run(scenario())
+    finally:
+        journal.close()
+    assert kind == "ack" and threads and set(threads) == {loop_thread}
