@@ -5,7 +5,8 @@ HMI anything: markup in names, strings where numbers belong, NaN, megabytes, dee
 The pages never interpret text as HTML (they set ``textContent``), but the hub and its
 JSON answers must not break on such data either. So every telemetry record, event and
 state passes :func:`clean_record` / :func:`clean_state` first: a site or loop name that is
-not a key-expression chunk, a record larger than :data:`MAX_RECORD_BYTES`, nesting deeper
+not a key-expression chunk, a record larger than :data:`MAX_RECORD_BYTES` (an event:
+:data:`MAX_EVENT_BYTES`), nesting deeper
 than :data:`MAX_DEPTH`, or a field of the wrong type rejects it (:class:`RejectedError`, one
 log line at the hub); non-finite numbers become ``null``; long texts are cut.
 """
@@ -21,6 +22,7 @@ from apc_gateway.telemetry.records import validate_name
 
 __all__ = [
     "MAX_DEPTH",
+    "MAX_EVENT_BYTES",
     "MAX_RECORD_BYTES",
     "MAX_TEXT",
     "RejectedError",
@@ -31,6 +33,9 @@ __all__ = [
 
 MAX_RECORD_BYTES: Final = 256 * 1024
 """Largest record or state (as JSON) the HMI keeps."""
+
+MAX_EVENT_BYTES: Final = 16 * 1024
+"""Largest event (as JSON) the HMI keeps: it keeps up to 500 per loop."""
 
 MAX_DEPTH: Final = 12
 """Deepest nesting of objects and lists in a record or state."""
@@ -51,8 +56,8 @@ def check_names(site: Any, loop: Any) -> tuple[str, str]:
     """``(site, loop)`` if both are valid names, else raise :class:`RejectedError`."""
     try:
         return validate_name(site, "site"), validate_name(loop, "loop")
-    except ValueError as exc:
-        raise RejectedError(str(exc)[:200]) from None
+    except ValueError:  # one message whatever the name: the hub logs once per message
+        raise RejectedError("a site or loop name that is not [A-Za-z0-9_-]+") from None
 
 
 def _plain(value: Any, depth: int) -> Any:
@@ -70,13 +75,15 @@ def _plain(value: Any, depth: int) -> Any:
     raise RejectedError(f"unexpected {type(value).__name__}")
 
 
-def _size_and_plain(doc: Mapping[str, Any], what: str) -> dict[str, Any]:
+def _size_and_plain(
+    doc: Mapping[str, Any], what: str, most: int = MAX_RECORD_BYTES
+) -> dict[str, Any]:
     try:
         size = len(json.dumps(doc, separators=(",", ":")))
     except (TypeError, ValueError, RecursionError) as exc:
         raise RejectedError(f"{what} is not JSON data: {str(exc)[:100]}") from None
-    if size > MAX_RECORD_BYTES:
-        raise RejectedError(f"{what} of {size} bytes (at most {MAX_RECORD_BYTES})")
+    if size > most:
+        raise RejectedError(f"{what} of more than {most} bytes")
     plain = _plain(dict(doc), 0)
     assert isinstance(plain, dict)
     return plain
@@ -125,7 +132,8 @@ def clean_record(stream: str, record: Any) -> dict[str, Any]:
     if not isinstance(record, dict):
         raise RejectedError(f"a {stream} record must be an object")
     check_names(record.get("site"), record.get("loop"))
-    doc = _size_and_plain(record, f"a {stream} record")
+    most = MAX_EVENT_BYTES if stream == "events" else MAX_RECORD_BYTES
+    doc = _size_and_plain(record, f"a {stream} record", most)
     t = doc.get("time")
     if isinstance(t, bool) or not isinstance(t, int | float):
         raise RejectedError("'time' must be a finite number")

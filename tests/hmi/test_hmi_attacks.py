@@ -275,6 +275,7 @@ def test_a_hostile_peer_breaks_nothing(attacked):
     assert "Traceback" not in log, log[-3000:]
     assert "ignoring a telemetry record from the fabric" in log
     assert log.count("'y' must be an object of numbers") == 1, log[-3000:]
+    assert log.count("a site or loop name that is not") == 1, log[-3000:]  # 3 bad names
     assert procs.procs[0][1].poll() is None
 
 
@@ -418,6 +419,14 @@ def test_session_and_login_attacks(attacked):
         status, _, body = web.get(path)
         assert status == 404, (path, status, body[:100])
     assert web.get("/static/app.css")[0] == 200
+    # the protective headers on every answer, errors included
+    for path in ("/", "/static/nope.js", "/api/loops/a%20b/x", "/nowhere", "/login"):
+        status, hdrs, _ = web.get(path)
+        assert "'unsafe-inline'" not in hdrs["content-security-policy"], path
+        assert "frame-ancestors 'none'" in hdrs["content-security-policy"], path
+        assert hdrs["x-content-type-options"] == "nosniff", path
+        assert hdrs["x-frame-options"] == "DENY" and hdrs["referrer-policy"] == "no-referrer"
+    assert Http(port).get("/api/fleet")[1]["x-content-type-options"] == "nosniff"  # 401
 
     # GET never changes anything; JSON without the token neither
     assert web.get("/api/loops/lab/evil/mode")[0] == 405
@@ -499,7 +508,8 @@ def test_parallel_guesses_are_counted_before_they_are_checked():
     ("record", "why"),
     [
         ({"site": "lab", "loop": "x", "time": 1.0, "y": {"a": [1]}}, "'y'"),
-        ({"site": "a b", "loop": "x", "time": 1.0}, "site"),
+        ({"site": "a b", "loop": "x", "time": 1.0}, "site or loop name"),
+        ({"site": "lab", "loop": "x", "time": 1.0, "seq": 1, "kind": "k", "m": "x" * 20000}, ""),
         ({"site": "lab", "loop": "x", "time": True}, "'time'"),
         ({"site": "lab", "loop": "x", "time": 1.0, "seq": 1.5}, "'seq'"),
         ({"site": "lab", "loop": "x", "time": 1.0, "mode": "M" * 100}, "'mode'"),
@@ -507,8 +517,9 @@ def test_parallel_guesses_are_counted_before_they_are_checked():
     ],
 )
 def test_ingress_rejects(record, why):
-    with pytest.raises(RejectedError, match=why):
-        clean_record("telemetry", record)
+    stream = "events" if "kind" in record else "telemetry"
+    with pytest.raises(RejectedError, match=why or "more than 16384 bytes"):
+        clean_record(stream, record)
 
 
 def test_ingress_keeps_good_data():
