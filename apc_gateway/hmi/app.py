@@ -481,4 +481,5 @@ def build_app(
     app.state.hub = hub
     app.state.history = history
     auth.on_audit = hub.broadcast_audit
+    auth.on_session_end = hub.end_streams
     return app

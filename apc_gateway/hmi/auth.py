@@ -65,6 +65,14 @@ class AuthContext:
     journal: Journal
     secure: bool
     on_audit: Callable[[dict[str, Any]], None] | None = None
+    on_session_end: Callable[[str], None] | None = None
+
+    def end_session(self, sid: str | None) -> Session | None:
+        """End a session, and with it its live streams (at once, not at their next message)."""
+        session = self.sessions.end(sid)
+        if session is not None and self.on_session_end is not None:
+            self.on_session_end(session.id)
+        return session
 
     def audit(self, kind: str, who: str, what: str, **kw: Any) -> dict[str, Any]:
         """An HMI audit record (journal + log + the live audit page)."""
@@ -103,7 +111,7 @@ def caller(request: Request) -> Caller | None:
         return None
     user = ctx.users.get(session.user)
     if user is None:  # removed from the users file: the session ends
-        ctx.sessions.end(session.id)
+        ctx.end_session(session.id)
         return None
     return Caller(session, user)
 
@@ -317,7 +325,7 @@ async def login(request: Request) -> Response:
         )
         return login_page(request, "Wrong user name or password.", 401)
     ctx.throttle.succeeded(user_key, begun=(peer_key,))
-    ctx.sessions.end(request.cookies.get(SESSION_COOKIE))  # a session from before: over
+    ctx.end_session(request.cookies.get(SESSION_COOKIE))  # a session from before: over
     session = ctx.sessions.create(user.name, peer)
     ctx.audit("hmi_login", f"{user.name}@hmi", "login", new=user.role, reason=f"from {peer}")
     response = RedirectResponse(_safe_next(form.get("next")), status_code=303)
@@ -346,7 +354,7 @@ async def logout(request: Request) -> Response:
     token = form.get("csrf") or request.headers.get("x-csrf-token")
     if not same_token(token, who.session.csrf):
         return _error(403, "missing or wrong CSRF token (reload the page)")
-    ctx.sessions.end(who.session.id)
+    ctx.end_session(who.session.id)
     ctx.audit("hmi_logout", who.by, "logout")
     response = RedirectResponse("/login", status_code=303)
     response.delete_cookie(SESSION_COOKIE, path="/")

@@ -449,6 +449,13 @@ class FleetHub:
         listener.put("fabric", {"status": self.fabric_status})
         return listener
 
+    def end_streams(self, owner: str) -> int:
+        """End every stream of session `owner` (logged out); how many."""
+        doomed = [x for x in self.listeners if x.owner == owner]
+        for listener in doomed:
+            listener.close()
+        return len(doomed)
+
     def unlisten(self, listener: Listener) -> None:
         """Forget a stream."""
         self.listeners.discard(listener)

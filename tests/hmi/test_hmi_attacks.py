@@ -567,3 +567,24 @@ def test_an_acknowledgement_from_a_worker_thread_reaches_the_streams_on_the_loop
     finally:
         journal.close()
     assert kind == "ack" and threads and set(threads) == {loop_thread}
+
+
+def test_logout_ends_the_sessions_streams_at_once(attacked):
+    web = Http(attacked["port"])
+    csrf = web.login("vic", "viewer-pass1")
+    stream, first = _open_stream(attacked["port"], web, "?site=lab&loop=quiet")  # no messages
+    assert first.startswith(b"HTTP/1.1 200"), first
+    stream.settimeout(10)  # well before the 15 s keepalive that used to notice it
+    status, _, _ = web.request(
+        "POST",
+        "/logout",
+        urlencode({"csrf": csrf}).encode(),
+        {"Content-Type": "application/x-www-form-urlencoded"},
+    )
+    assert status == 303
+    data = first
+    while b"event: end" not in data:
+        chunk = stream.recv(65536)
+        assert chunk, data
+        data += chunk
+    stream.close()
