@@ -292,15 +292,17 @@ class Console:
         seen: set[tuple[str, str, int]] = set()
         lock = threading.Lock()
         replaying = [True]
-        backlog: list[tuple[str, bytes]] = []
+        backlog: list[tuple[str, bytes, tuple[str, str]]] = []
 
-        def deliver(stream: str, payload: bytes) -> None:
+        def deliver(stream: str, payload: bytes, origin: tuple[str, str] | None = None) -> None:
             try:
                 record = json.loads(payload)
             except (UnicodeDecodeError, json.JSONDecodeError, RecursionError):
                 return  # not a record (RecursionError: nested thousands of levels deep)
             if not isinstance(record, dict):
                 return
+            if origin is not None and (record.get("site"), record.get("loop")) != origin:
+                return  # a record that names another loop than the key it came on
             if stream == "events":
                 seq = record.get("seq", -1)
                 if isinstance(seq, bool) or not isinstance(seq, int):
@@ -311,12 +313,13 @@ class Console:
                 seen.add(key)
             on_record(stream, record)
 
-        def live(stream: str, _site: str, _loop: str, payload: bytes) -> None:
+        def live(stream: str, key_site: str, key_loop: str, payload: bytes) -> None:
             with lock:
                 if replaying[0] and stream == "events":
-                    backlog.append((stream, payload))  # until the replay has been delivered
+                    # until the replay has been delivered
+                    backlog.append((stream, payload, (key_site, key_loop)))
                     return
-                deliver(stream, payload)
+                deliver(stream, payload, (key_site, key_loop))
 
         sub = self.fabric.subscribe(site, loop, live, on_alive)
         try:
@@ -326,8 +329,8 @@ class Console:
         finally:
             with lock:
                 replaying[0] = False
-                for stream, payload in backlog:
-                    deliver(stream, payload)
+                for stream, payload, origin in backlog:
+                    deliver(stream, payload, origin)
                 backlog.clear()
         return sub
 

@@ -20,6 +20,7 @@ not ``apc/**``: the gateway's access control admits only those (docs/zenoh-secur
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import threading
@@ -212,9 +213,17 @@ class Fabric:
                 _log.warning("%s: %s", selector, reply.err.payload.to_string())
                 continue
             try:
-                out.append(parse_replay(reply.ok.payload.to_bytes()))
+                rep = parse_replay(reply.ok.payload.to_bytes())
             except ReplayError as exc:
                 _log.warning("%s: %s", selector, exc)
+                continue
+            if (rep.site, rep.loop) != _split(str(reply.ok.key_expr)):
+                _log.warning("%s: a replay of %s/%s from another key", selector, rep.site, rep.loop)
+                continue
+            mine = [
+                r for r in rep.records if (r.get("site"), r.get("loop")) == (rep.site, rep.loop)
+            ]
+            out.append(dataclasses.replace(rep, records=mine))
         return out
 
     def alive(

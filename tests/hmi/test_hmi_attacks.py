@@ -118,7 +118,12 @@ class HostilePeer:
             "next_seq": 3,
             "first_seq": 1,
             # a malformed replay: times that are not numbers (sorted with numbers before)
-            "records": [_event("evil", 1, time="soon"), _event("evil", 2, message=XSS)],
+            # and one that names another loop than the replay's
+            "records": [
+                _event("evil", 1, time="soon"),
+                _event("evil", 2, message=XSS),
+                _event("victim", 3),
+            ],
         }
 
         def on_events(query) -> None:
@@ -192,6 +197,9 @@ def _flood(peer: HostilePeer) -> None:
     ]
     for payload in bad:
         peer.put("telemetry", "lab", "evil", payload)
+    # records that claim to be another loop's than the key they come on
+    peer.put("telemetry", "lab", "evil", json.dumps(_telemetry("victim")))
+    peer.put("events", "lab", "evil", json.dumps(_event("victim", 20)))
     for event in (
         _event("evil", "12"),
         _event("evil", 13, time=None),
@@ -248,6 +256,7 @@ def test_a_hostile_peer_breaks_nothing(attacked):
     loops = api.json("/api/fleet")["loops"]
     assert all("<" not in r["site"] and "<" not in r["loop"] for r in loops), loops
     assert "broken" not in {r["loop"] for r in loops}  # its state was malformed: ignored
+    assert "victim" not in {r["loop"] for r in loops}  # spoofed from lab/evil's keys
     detail = api.json("/api/loops/lab/evil")
     seqs = sorted(e["seq"] for e in detail["events"])
     assert seqs == [2, 10, 11], seqs  # the replay's good one and the live good ones
