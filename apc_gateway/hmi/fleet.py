@@ -19,7 +19,7 @@ import asyncio
 import contextlib
 import logging
 import time
-from collections import deque
+from collections import OrderedDict, deque
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any, Final
@@ -39,7 +39,8 @@ EVENTS_PER_LOOP: Final = 500
 """Events the hub keeps per loop (the alarm list, the faceplate's event list)."""
 
 MAX_LOOPS: Final = 5000
-"""Loops the hub keeps at most (a peer inventing names must not exhaust the memory)."""
+"""Loops the hub keeps at most (a peer inventing names must not exhaust the memory); beyond
+it the hub forgets the loop it heard from longest ago."""
 
 _OVERVIEW_EVERY_S: Final = 0.5
 _REJECT_LOG_EVERY_S: Final = 60.0
@@ -211,7 +212,7 @@ class FleetHub:
         self.state_every = state_every
         self.retry_s = retry_s
         self._opener = opener or (lambda c, f: Console.open(c, config_file=f, user="hmi"))
-        self.views: dict[tuple[str, str], LoopView] = {}
+        self.views: OrderedDict[tuple[str, str], LoopView] = OrderedDict()
         self.acks: dict[str, dict[str, Any]] = {}
         self.listeners: set[Listener] = set()
         self.console: Console | None = None
@@ -300,8 +301,6 @@ class FleetHub:
                 self._reject("state", reply.site, reply.loop, exc)
                 continue
             view = self._view(reply.site, reply.loop)
-            if view is None:
-                continue
             view.state, view.state_time = state, now
             view.state_error = str(reply.error)[:500]
             if reply.state is not None and not view.alive:
@@ -321,14 +320,22 @@ class FleetHub:
             with contextlib.suppress(RuntimeError):
                 loop.call_soon_threadsafe(self._on_alive, site, loop_name, alive)
 
-    def _view(self, site: str, loop: str) -> LoopView | None:
-        """The view of site/loop (created), or ``None`` beyond :data:`MAX_LOOPS`."""
-        view = self.views.get((site, loop))
-        if view is None:
-            if len(self.views) >= MAX_LOOPS:
-                self._reject("loop", site, loop, RejectedError(f"more than {MAX_LOOPS} loops"))
-                return None
-            view = self.views[(site, loop)] = LoopView(site, loop)
+    def _view(self, site: str, loop: str) -> LoopView:
+        """The view of site/loop, created if new.
+
+        Beyond :data:`MAX_LOOPS` the one heard from longest ago goes, so that a peer
+        inventing names cannot crowd out the real loops, which keep publishing.
+        """
+        key = (site, loop)
+        view = self.views.get(key)
+        if view is not None:
+            self.views.move_to_end(key)
+            return view
+        if len(self.views) >= MAX_LOOPS:
+            (old_site, old_loop), _ = self.views.popitem(last=False)
+            why = RejectedError(f"more than {MAX_LOOPS} loops: forgetting the quietest")
+            self._reject("loop", old_site, old_loop, why)
+        view = self.views[key] = LoopView(site, loop)
         return view
 
     def _reject(self, what: str, site: Any, loop: Any, exc: Exception) -> None:
@@ -358,8 +365,6 @@ class FleetHub:
             self._reject("liveliness token", site, loop, exc)
             return
         view = self._view(site, loop)
-        if view is None:
-            return
         view.alive = alive
         for listener in list(self.listeners):
             if listener.wants(site, loop):
@@ -375,8 +380,6 @@ class FleetHub:
             return
         site, loop = record["site"], record["loop"]
         view = self._view(site, loop)
-        if view is None:
-            return
         if stream == "telemetry":
             view.telemetry = record
             view.alive = True

@@ -597,3 +597,21 @@ def test_logout_ends_the_sessions_streams_at_once(attacked):
         assert chunk, data
         data += chunk
     stream.close()
+
+
+def test_invented_loops_do_not_crowd_out_real_ones(tmp_path, monkeypatch):
+    from apc_gateway.hmi import fleet
+    from apc_gateway.hmi.journal import Journal
+
+    monkeypatch.setattr(fleet, "MAX_LOOPS", 3)
+    journal = Journal(tmp_path / "hmi.sqlite")
+    try:
+        hub = fleet.FleetHub((), None, journal)
+        hub._on_record("telemetry", _telemetry("real"))
+        for i in range(10):  # a peer invents names; the real loop keeps publishing
+            hub._on_record("telemetry", _telemetry(f"fake{i}"))
+            hub._on_record("telemetry", _telemetry("real"))
+        assert len(hub.views) == 3 and ("lab", "real") in hub.views
+        assert ("lab", "fake9") in hub.views and ("lab", "fake0") not in hub.views
+    finally:
+        journal.close()
