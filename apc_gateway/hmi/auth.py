@@ -199,7 +199,9 @@ def action(role: str, what: str) -> Callable[..., Handler]:
                 return _error(400, "expected a JSON object")
             params = request.path_params
             if not has_role(who.user.role, role):
-                detail = what.format(**params, **{k: body.get(k, "?") for k in ("output",)})
+                detail = what.format(
+                    **params, **{k: str(body.get(k, "?"))[:64] for k in ("output",)}
+                )
                 _ctx(request).audit(
                     "hmi_refused",
                     who.by,

@@ -371,6 +371,15 @@ def test_very_many_loops_and_leaking_streams(attacked):
             "the dropped streams to be forgotten",
             lambda: api.json("/api/session"),
         )
+    # HEAD of the stream: no body, and no stream left behind
+    head = socket.create_connection(("127.0.0.1", attacked["port"]), timeout=30)
+    cookie = "; ".join(f"{k}={v}" for k, v in api.cookies.items())
+    head.sendall(
+        f"HEAD /api/stream HTTP/1.1\r\nHost: 127.0.0.1\r\nCookie: {cookie}\r\n\r\n".encode()
+    )
+    assert head.recv(4096).startswith(b"HTTP/1.1 ")
+    head.close()
+    wait(lambda: api.json("/api/session")["streams"] == 0, 30, "no stream left by HEAD")
     assert "Traceback" not in procs.log("hmi")
 
 
