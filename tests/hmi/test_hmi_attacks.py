@@ -624,3 +624,34 @@ def test_invented_loops_do_not_crowd_out_real_ones(tmp_path, monkeypatch):
         assert ("lab", "fake9") in hub.views and ("lab", "fake0") not in hub.views
     finally:
         journal.close()
+
+
+def test_unknown_names_cost_the_same_argon2_work(tmp_path, monkeypatch):
+    from apc_gateway.hmi import users as users_mod
+
+    store = users_mod.UserStore(users_file(tmp_path / "users.json", {"ann": USERS["ann"]}))
+    calls: list[str] = []
+    real = users_mod._hasher
+
+    class Counting:
+        def verify(self, digest: str, password: str) -> bool:
+            calls.append(digest)
+            return real.verify(digest, password)
+
+    monkeypatch.setattr(users_mod, "_hasher", Counting())
+    assert store.verify("nobody", "operator-pass") is None
+    assert store.verify("ann", "wrong-password") is None
+    assert store.verify("ann", "operator-pass") is not None
+    assert len(calls) == 3 and calls[0] == users_mod._DUMMY_HASH
+    # the same argon2 parameters for the stand-in as for real users
+    assert calls[0].split("$")[:4] == calls[1].split("$")[:4]
+
+
+@pytest.mark.parametrize("host", ["0.0.0.0", "::", "10.1.2.3", "hmi.example", "::ffff:127.0.0.1"])
+def test_no_plain_http_off_loopback(host):
+    from apc_gateway.hmi.server import ListenError, check_listen
+
+    with pytest.raises(ListenError, match=f"refusing to listen on {host} without TLS"):
+        check_listen(host, None, None)
+    for loopback in ("127.0.0.1", "::1", "localhost", "127.0.0.2"):
+        assert check_listen(loopback, None, None) is None
