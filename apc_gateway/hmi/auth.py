@@ -40,6 +40,7 @@ __all__ = [
     "login_page",
     "logout",
     "page",
+    "public_origin",
     "read_body",
 ]
 
@@ -66,6 +67,9 @@ class AuthContext:
     secure: bool
     on_audit: Callable[[dict[str, Any]], None] | None = None
     on_session_end: Callable[[str], None] | None = None
+    origin: str | None = None
+    """The browsers' origin behind a reverse proxy (``--public-url``), e.g.
+    ``https://hmi.example``; ``None``: the request's own scheme and Host."""
 
     def end_session(self, sid: str | None) -> Session | None:
         """End a session, and with it its live streams (at once, not at their next message)."""
@@ -134,10 +138,34 @@ def _error(status: int, message: str) -> JSONResponse:
     return JSONResponse({"error": message}, status_code=status)
 
 
+def public_origin(url: str) -> str:
+    """The origin browsers send for `url` (``--public-url``): ``scheme://host[:port]``.
+
+    Raises
+    ------
+    ValueError
+        If `url` is not an http(s) URL with a host and without a path.
+    """
+    parts = urlsplit(url.strip())
+    if parts.scheme not in ("http", "https") or not parts.hostname:
+        raise ValueError(f"--public-url {url!r}: expected https://HOST[:PORT]")
+    if parts.path not in ("", "/") or parts.query or parts.fragment or parts.username:
+        raise ValueError(f"--public-url {url!r}: only scheme, host and port (no path)")
+    host = parts.hostname.lower()
+    if ":" in host:
+        host = f"[{host}]"
+    default = {"http": 80, "https": 443}[parts.scheme]
+    port = "" if parts.port in (None, default) else f":{parts.port}"
+    return f"{parts.scheme}://{host}{port}"
+
+
 def _same_origin(request: Request) -> bool:
     origin = request.headers.get("origin")
     if origin is None:  # not sent (older browsers, plain clients): CSRF token decides
         return True
+    expected = _ctx(request).origin
+    if expected is not None:  # behind a reverse proxy: Host and scheme are the proxy's
+        return origin.lower() == expected
     parts = urlsplit(origin)
     return parts.netloc == request.headers.get("host", "") and parts.scheme == request.url.scheme
 

@@ -98,6 +98,13 @@ def add_hmi_parsers(sub: Any) -> None:
         metavar="H",
         help="a session ends after H hours without a request (default 8)",
     )
+    h.add_argument(
+        "--public-url",
+        metavar="URL",
+        help="the address browsers use behind a TLS reverse proxy on this host, e.g. "
+        "https://hmi.example: POSTs must come from that origin, and with https the "
+        "cookies are Secure",
+    )
     h.add_argument("--access-log", action="store_true", help="log every HTTP request")
 
     u = sub.add_parser(
@@ -166,7 +173,7 @@ def run_hmi(args: argparse.Namespace) -> int:
         import uvicorn  # noqa: F401
     except ImportError as exc:
         return _fail("hmi", f"needs the extra 'hmi': pip install 'apc-gateway[hmi]' ({exc})")
-    from .auth import AuthContext
+    from .auth import AuthContext, public_origin
     from .fleet import FleetHub
     from .history import History, HistoryError
     from .journal import Journal, JournalError
@@ -180,6 +187,10 @@ def run_hmi(args: argparse.Namespace) -> int:
         host, port = parse_listen(args.listen)
         tls = check_listen(host, args.cert, args.key)
     except ListenError as exc:
+        return _fail("hmi", str(exc))
+    try:
+        origin = None if args.public_url is None else public_origin(args.public_url)
+    except ValueError as exc:
         return _fail("hmi", str(exc))
     users_path = args.users or default_users_file()
     try:
@@ -210,7 +221,8 @@ def run_hmi(args: argparse.Namespace) -> int:
         sessions=SessionStore(idle_s=args.session_hours * 3600.0),
         throttle=LoginThrottle(),
         journal=journal,
-        secure=tls is not None,
+        secure=tls is not None or (origin or "").startswith("https:"),
+        origin=origin,
     )
     import asyncio  # here, not at the top: `apc-gateway health` must stay light
 

@@ -655,3 +655,33 @@ def test_no_plain_http_off_loopback(host):
         check_listen(host, None, None)
     for loopback in ("127.0.0.1", "::1", "localhost", "127.0.0.2"):
         assert check_listen(loopback, None, None) is None
+
+
+def test_behind_a_reverse_proxy(tmp_path, capsys):
+    from apc_gateway.cli import main
+
+    procs = Procs(tmp_path)
+    users = users_file(tmp_path / "users.json", USERS)
+    try:
+        port = hmi(
+            procs,
+            users,
+            tmp_path / "state",
+            *("--connect", f"tcp/127.0.0.1:{free_port()}"),
+            *("--public-url", "https://HMI.example:443/"),
+        )
+        web = Http(port)
+        csrf = web.login("ann", "operator-pass")
+        cookie = next(c for c in web.set_cookie_headers if c.startswith("apc_hmi_session="))
+        assert "Secure" in cookie and "HttpOnly" in cookie
+        path, body = "/api/loops/lab/tank1/mode", {"mode": "AUTO"}
+        # the proxy's Host and scheme are not the browser's: the public origin counts
+        status, _, data = web.post_json(path, body, csrf, {"Origin": "https://hmi.example"})
+        assert status == 503 and b"no connection to the fabric" in data  # passed the checks
+        for origin in (f"http://127.0.0.1:{port}", "https://evil.example", "null"):
+            assert web.post_json(path, body, csrf, {"Origin": origin})[0] == 403, origin
+    finally:
+        procs.stop_all()
+    for bad in ("hmi.example", "https://hmi.example/hmi", "ftp://hmi.example"):
+        code = main(["hmi", "--users", str(users), "--public-url", bad])
+        assert code == 2 and "--public-url" in capsys.readouterr().err, bad
