@@ -294,7 +294,20 @@ def test_markup_from_the_fabric_stays_text_in_the_browser(attacked):
 
     api, port = attacked["api"], attacked["port"]
     _flood(attacked["peer"])
+    # two loops whose row ids used to be the same ("row-a-b-c")
+    for site, loop in (("a-b", "c"), ("a", "b-c")):
+        attacked["peer"].put(
+            "telemetry", site, loop, json.dumps({**_telemetry(loop), "site": site})
+        )
     wait(lambda: api.json("/api/loops/lab/evil")["state"], 20, "the state of lab/evil")
+    wait(
+        lambda: (
+            {("a-b", "c"), ("a", "b-c")}
+            <= {(r["site"], r["loop"]) for r in api.json("/api/fleet")["loops"]}
+        ),
+        20,
+        "the loops a-b/c and a/b-c",
+    )
     # a failed login with markup as the user name lands in the audit log
     web = Http(port)
     _, _, page = web.get("/login")
@@ -335,6 +348,20 @@ def test_markup_from_the_fabric_stays_text_in_the_browser(attacked):
                     " scripts: [...document.scripts].filter(s => !s.src).length})"
                 )
                 assert found == {"xss": 0, "csp": [], "imgs": 0, "scripts": 0}, (path, found)
+                if path == "/":
+                    for loop in ("a-b/c", "a/b-c"):
+                        page.wait_for_selector(f'#fleet tr[data-loop="{loop}"]')
+                    # both rows stay after further summaries of either loop
+                    for site, loop in (("a-b", "c"), ("a", "b-c")):
+                        attacked["peer"].put(
+                            "telemetry", site, loop, json.dumps({**_telemetry(loop), "site": site})
+                        )
+                    page.wait_for_timeout(1500)  # the overview's summaries: twice a second
+                    n = page.evaluate(
+                        "() => ['a-b/c', 'a/b-c'].map(k => document.querySelectorAll("
+                        "`#fleet tr[data-loop='${k}']`).length)"
+                    )
+                    assert n == [1, 1], n
         finally:
             close_context(ctx)
 
