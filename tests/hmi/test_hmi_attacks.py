@@ -160,6 +160,7 @@ def attacked(tmp_path_factory):
     peer = HostilePeer()
     try:
         users = users_file(tmp / "users.json", USERS)
+        started = time.monotonic()
         port = hmi(procs, users, tmp / "state", "--connect", peer.endpoint)
         api = Http(port)
         api.login("ann", "operator-pass")
@@ -169,7 +170,7 @@ def attacked(tmp_path_factory):
             "the HMI to watch the fabric",
             lambda: procs.log("hmi")[-2000:],
         )
-        yield {"port": port, "procs": procs, "peer": peer, "api": api}
+        yield {"port": port, "procs": procs, "peer": peer, "api": api, "started": started}
     finally:
         procs.stop_all()
         peer.close()
@@ -283,8 +284,11 @@ def test_a_hostile_peer_breaks_nothing(attacked):
     log = procs.log("hmi")
     assert "Traceback" not in log, log[-3000:]
     assert "ignoring a telemetry record from the fabric" in log
-    assert log.count("'y' must be an object of numbers") == 1, log[-3000:]
-    assert log.count("a site or loop name that is not") == 1, log[-3000:]  # 3 bad names
+    # (a reason is logged again after a minute: a slow machine may take longer than that)
+    most = 1 + int((time.monotonic() - attacked["started"]) / 60.0)
+    assert 1 <= log.count("'y' must be an object of numbers") <= most, log[-3000:]
+    # bad names came from telemetry, a liveliness token and every state query (2 s)
+    assert 1 <= log.count("a site or loop name that is not") <= most, log[-3000:]
     assert procs.procs[0][1].poll() is None
 
 
