@@ -297,8 +297,25 @@ async def stream(request: Request, who: Caller) -> Response:
     mine = sum(1 for x in hub.listeners if x.owner == who.session.id)
     if mine >= MAX_STREAMS_PER_SESSION:
         return _err(429, f"too many live streams of this session ({MAX_STREAMS_PER_SESSION})")
-    sessions = request.app.state.auth.sessions
+    auth = request.app.state.auth
     listener = hub.listen(site, loop, owner=who.session.id)
+    checked = [time.monotonic()]
+
+    def still_allowed() -> bool:
+        """Whether the session lives and its user is still in the users file.
+
+        The file is looked at every :data:`_KEEPALIVE_S` at most: a stream makes no
+        requests that would notice a removed user.
+        """
+        if not auth.sessions.alive(who.session):
+            return False
+        now = time.monotonic()
+        if now >= checked[0] + _KEEPALIVE_S:
+            checked[0] = now
+            if auth.users.get(who.user.name) is None:
+                auth.end_session(who.session.id)
+                return False
+        return True
 
     async def messages() -> AsyncIterator[bytes]:
         try:
@@ -307,12 +324,12 @@ async def stream(request: Request, who: Caller) -> Response:
                 try:
                     item = await asyncio.wait_for(listener.queue.get(), _KEEPALIVE_S)
                 except TimeoutError:
-                    if not sessions.alive(who.session):
+                    if not still_allowed():
                         yield b"event: end\ndata: {}\n\n"
                         return
                     yield b": keepalive\n\n"
                     continue
-                if item is None or not sessions.alive(who.session):
+                if item is None or not still_allowed():
                     yield b"event: end\ndata: {}\n\n"
                     return
                 kind, data = item

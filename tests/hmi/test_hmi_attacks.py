@@ -631,8 +631,9 @@ def test_logout_ends_the_sessions_streams_at_once(attacked):
         {"Content-Type": "application/x-www-form-urlencoded"},
     )
     assert status == 303
-    data = first
+    data, deadline = first, time.monotonic() + 10
     while b"event: end" not in data:
+        assert time.monotonic() < deadline, data[-500:]
         chunk = stream.recv(65536)
         assert chunk, data
         data += chunk
@@ -716,3 +717,28 @@ def test_behind_a_reverse_proxy(tmp_path, capsys):
     for bad in ("hmi.example", "https://hmi.example/hmi", "ftp://hmi.example"):
         code = main(["hmi", "--users", str(users), "--public-url", bad])
         assert code == 2 and "--public-url" in capsys.readouterr().err, bad
+
+
+def test_a_removed_user_loses_the_live_stream(tmp_path):
+    from apc_gateway.hmi.users import remove_user
+
+    procs = Procs(tmp_path)
+    users = users_file(tmp_path / "users.json", USERS)
+    try:
+        port = hmi(procs, users, tmp_path / "state", "--connect", f"tcp/127.0.0.1:{free_port()}")
+        web = Http(port)
+        web.login("vic", "viewer-pass1")
+        stream, first = _open_stream(port, web)  # no fabric: only keepalives from now on
+        assert first.startswith(b"HTTP/1.1 200"), first
+        remove_user(users, "vic")
+        stream.settimeout(60)  # the next check is at the latest at the 15 s keepalive
+        data, deadline = first, time.monotonic() + 60  # fabric messages come every 3 s
+        while b"event: end" not in data:
+            assert time.monotonic() < deadline, data[-500:]
+            chunk = stream.recv(65536)
+            assert chunk, data
+            data += chunk
+        stream.close()
+        assert web.get("/api/session")[0] == 401
+    finally:
+        procs.stop_all()
