@@ -72,6 +72,14 @@ _ANSWERS: Final = {
 }
 
 
+def _order(record: Mapping[str, Any]) -> tuple[float, int]:
+    """Sort key of a replayed event: time, seq (a malformed one sorts first)."""
+    t, seq = record.get("time"), record.get("seq")
+    ok_t = isinstance(t, int | float) and not isinstance(t, bool)
+    ok_seq = isinstance(seq, int) and not isinstance(seq, bool)
+    return (float(t) if ok_t else 0.0, seq if ok_seq else 0)  # type: ignore[arg-type]
+
+
 class ConsoleError(RuntimeError):
     """No gateway could be reached or asked (the message says which and why)."""
 
@@ -252,7 +260,7 @@ class Console:
         except TelemetryError as exc:
             raise ConsoleError(str(exc)) from None
         records = [r for rep in replays for r in rep.records]
-        return sorted(records, key=lambda r: (r.get("time", 0.0), r.get("seq", 0)))
+        return sorted(records, key=_order)
 
     def watch(
         self,
@@ -284,28 +292,34 @@ class Console:
         seen: set[tuple[str, str, int]] = set()
         lock = threading.Lock()
         replaying = [True]
-        backlog: list[tuple[str, bytes]] = []
+        backlog: list[tuple[str, bytes, tuple[str, str]]] = []
 
-        def deliver(stream: str, payload: bytes) -> None:
+        def deliver(stream: str, payload: bytes, origin: tuple[str, str] | None = None) -> None:
             try:
                 record = json.loads(payload)
-            except (UnicodeDecodeError, json.JSONDecodeError):
-                return
+            except (UnicodeDecodeError, json.JSONDecodeError, RecursionError):
+                return  # not a record (RecursionError: nested thousands of levels deep)
             if not isinstance(record, dict):
                 return
+            if origin is not None and (record.get("site"), record.get("loop")) != origin:
+                return  # a record that names another loop than the key it came on
             if stream == "events":
-                key = (str(record.get("site")), str(record.get("loop")), int(record.get("seq", -1)))
+                seq = record.get("seq", -1)
+                if isinstance(seq, bool) or not isinstance(seq, int):
+                    return  # not a gateway's event (they all have an integer seq)
+                key = (str(record.get("site")), str(record.get("loop")), seq)
                 if key in seen:
                     return
                 seen.add(key)
             on_record(stream, record)
 
-        def live(stream: str, _site: str, _loop: str, payload: bytes) -> None:
+        def live(stream: str, key_site: str, key_loop: str, payload: bytes) -> None:
             with lock:
                 if replaying[0] and stream == "events":
-                    backlog.append((stream, payload))  # until the replay has been delivered
+                    # until the replay has been delivered
+                    backlog.append((stream, payload, (key_site, key_loop)))
                     return
-                deliver(stream, payload)
+                deliver(stream, payload, (key_site, key_loop))
 
         sub = self.fabric.subscribe(site, loop, live, on_alive)
         try:
@@ -315,8 +329,8 @@ class Console:
         finally:
             with lock:
                 replaying[0] = False
-                for stream, payload in backlog:
-                    deliver(stream, payload)
+                for stream, payload, origin in backlog:
+                    deliver(stream, payload, origin)
                 backlog.clear()
         return sub
 

@@ -56,12 +56,15 @@ from .fleet import FleetHub
 from .history import History, HistoryError, trend_point
 from .journal import alarm_id
 
-__all__ = ["MAX_STREAMS", "ROUTES", "build_app"]
+__all__ = ["MAX_STREAMS", "MAX_STREAMS_PER_SESSION", "ROUTES", "build_app"]
 
 _log = logging.getLogger(__name__)
 
 MAX_STREAMS: Final = 64
 """Open live streams at most (all browsers together)."""
+
+MAX_STREAMS_PER_SESSION: Final = 8
+"""Open live streams of one session at most (one user cannot take all of them)."""
 
 _KEEPALIVE_S: Final = 15.0
 _SECURITY_HEADERS: Final = [
@@ -164,7 +167,7 @@ async def static_file(request: Request) -> Response:
 # ------------------------------------------------------------------------ reads
 @api
 async def session_info(request: Request, who: Caller) -> Response:
-    """Who is logged in, with which role, and the CSRF token of the session."""
+    """Who is logged in, with which role, the session's CSRF token and open streams."""
     hub = _hub(request)
     return JSONResponse(
         {
@@ -173,6 +176,7 @@ async def session_info(request: Request, who: Caller) -> Response:
             "csrf": who.session.csrf,
             "fabric": hub.fabric_status,
             "history": _history(request).where,
+            "streams": sum(1 for x in hub.listeners if x.owner == who.session.id),
         }
     )
 
@@ -290,8 +294,28 @@ async def stream(request: Request, who: Caller) -> Response:
     hub = _hub(request)
     if len(hub.listeners) >= MAX_STREAMS:
         return _err(503, f"too many live streams open ({MAX_STREAMS})")
-    sessions = request.app.state.auth.sessions
-    listener = hub.listen(site, loop)
+    mine = sum(1 for x in hub.listeners if x.owner == who.session.id)
+    if mine >= MAX_STREAMS_PER_SESSION:
+        return _err(429, f"too many live streams of this session ({MAX_STREAMS_PER_SESSION})")
+    auth = request.app.state.auth
+    listener = hub.listen(site, loop, owner=who.session.id)
+    checked = [time.monotonic()]
+
+    def still_allowed() -> bool:
+        """Whether the session lives and its user is still in the users file.
+
+        The file is looked at every :data:`_KEEPALIVE_S` at most: a stream makes no
+        requests that would notice a removed user.
+        """
+        if not auth.sessions.alive(who.session):
+            return False
+        now = time.monotonic()
+        if now >= checked[0] + _KEEPALIVE_S:
+            checked[0] = now
+            if auth.users.get(who.user.name) is None:
+                auth.end_session(who.session.id)
+                return False
+        return True
 
     async def messages() -> AsyncIterator[bytes]:
         try:
@@ -300,16 +324,20 @@ async def stream(request: Request, who: Caller) -> Response:
                 try:
                     item = await asyncio.wait_for(listener.queue.get(), _KEEPALIVE_S)
                 except TimeoutError:
-                    if not sessions.alive(who.session):
+                    if not still_allowed():
                         yield b"event: end\ndata: {}\n\n"
                         return
                     yield b": keepalive\n\n"
                     continue
-                if item is None or not sessions.alive(who.session):
+                if item is None or not still_allowed():
                     yield b"event: end\ndata: {}\n\n"
                     return
                 kind, data = item
-                payload = json.dumps(data, separators=(",", ":"), allow_nan=False, default=str)
+                try:
+                    payload = json.dumps(data, separators=(",", ":"), allow_nan=False, default=str)
+                except (TypeError, ValueError, RecursionError) as exc:  # never ends the stream
+                    _log.warning("live stream: a %s message not sent: %s", kind, exc)
+                    continue
                 yield f"event: {kind}\ndata: {payload}\n\n".encode()
         finally:
             hub.unlisten(listener)
@@ -470,4 +498,5 @@ def build_app(
     app.state.hub = hub
     app.state.history = history
     auth.on_audit = hub.broadcast_audit
+    auth.on_session_end = hub.end_streams
     return app

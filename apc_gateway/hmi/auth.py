@@ -40,6 +40,7 @@ __all__ = [
     "login_page",
     "logout",
     "page",
+    "public_origin",
     "read_body",
 ]
 
@@ -65,6 +66,17 @@ class AuthContext:
     journal: Journal
     secure: bool
     on_audit: Callable[[dict[str, Any]], None] | None = None
+    on_session_end: Callable[[str], None] | None = None
+    origin: str | None = None
+    """The browsers' origin behind a reverse proxy (``--public-url``), e.g.
+    ``https://hmi.example``; ``None``: the request's own scheme and Host."""
+
+    def end_session(self, sid: str | None) -> Session | None:
+        """End a session, and with it its live streams (at once, not at their next message)."""
+        session = self.sessions.end(sid)
+        if session is not None and self.on_session_end is not None:
+            self.on_session_end(session.id)
+        return session
 
     def audit(self, kind: str, who: str, what: str, **kw: Any) -> dict[str, Any]:
         """An HMI audit record (journal + log + the live audit page)."""
@@ -103,7 +115,7 @@ def caller(request: Request) -> Caller | None:
         return None
     user = ctx.users.get(session.user)
     if user is None:  # removed from the users file: the session ends
-        ctx.sessions.end(session.id)
+        ctx.end_session(session.id)
         return None
     return Caller(session, user)
 
@@ -126,10 +138,34 @@ def _error(status: int, message: str) -> JSONResponse:
     return JSONResponse({"error": message}, status_code=status)
 
 
+def public_origin(url: str) -> str:
+    """The origin browsers send for `url` (``--public-url``): ``scheme://host[:port]``.
+
+    Raises
+    ------
+    ValueError
+        If `url` is not an http(s) URL with a host and without a path.
+    """
+    parts = urlsplit(url.strip())
+    if parts.scheme not in ("http", "https") or not parts.hostname:
+        raise ValueError(f"--public-url {url!r}: expected https://HOST[:PORT]")
+    if parts.path not in ("", "/") or parts.query or parts.fragment or parts.username:
+        raise ValueError(f"--public-url {url!r}: only scheme, host and port (no path)")
+    host = parts.hostname.lower()
+    if ":" in host:
+        host = f"[{host}]"
+    default = {"http": 80, "https": 443}[parts.scheme]
+    port = "" if parts.port in (None, default) else f":{parts.port}"
+    return f"{parts.scheme}://{host}{port}"
+
+
 def _same_origin(request: Request) -> bool:
     origin = request.headers.get("origin")
     if origin is None:  # not sent (older browsers, plain clients): CSRF token decides
         return True
+    expected = _ctx(request).origin
+    if expected is not None:  # behind a reverse proxy: Host and scheme are the proxy's
+        return origin.lower() == expected
     parts = urlsplit(origin)
     return parts.netloc == request.headers.get("host", "") and parts.scheme == request.url.scheme
 
@@ -191,7 +227,9 @@ def action(role: str, what: str) -> Callable[..., Handler]:
                 return _error(400, "expected a JSON object")
             params = request.path_params
             if not has_role(who.user.role, role):
-                detail = what.format(**params, **{k: body.get(k, "?") for k in ("output",)})
+                detail = what.format(
+                    **params, **{k: str(body.get(k, "?"))[:64] for k in ("output",)}
+                )
                 _ctx(request).audit(
                     "hmi_refused",
                     who.by,
@@ -229,7 +267,21 @@ border-radius:4px;background:#3d7be0;color:#fff;font-weight:600;cursor:pointer}
 
 
 def _safe_next(target: str | None) -> str:
-    if not target or not target.startswith("/") or target.startswith("//") or "\\" in target:
+    """`target` if it is a path of this site, else ``/`` (no open redirect).
+
+    Only ``/`` followed by printable ASCII without a backslash or a space, never
+    ``//``: browsers drop tabs and newlines in a URL, read a backslash as a slash and
+    ``//host`` as another site.
+    """
+    if (
+        not target
+        or len(target) > 2000
+        or not target.startswith("/")
+        or any(not 0x21 <= ord(c) < 0x7F or c == "\\" for c in target)
+    ):
+        return "/"
+    parts = urlsplit(target)
+    if parts.scheme or parts.netloc or target.startswith("//"):
         return "/"
     return target
 
@@ -287,13 +339,13 @@ async def login(request: Request) -> Response:
         return login_page(request, "The login form expired: please try again.", 403)
     name, password = form.get("user", "")[:64], form.get("password", "")[:1024]
     peer = _peer(request)
-    keys = (f"user:{name}", f"peer:{peer}")
-    wait = ctx.throttle.wait_s(*keys)
+    user_key, peer_key = f"user:{name}", f"peer:{peer}"
+    wait = ctx.throttle.begin(user_key, peer_key)  # counted as a failure until it succeeds
     if wait > 0:
-        return login_page(request, f"Too many failed logins: wait {wait:.0f} s.", 429)
+        return login_page(request, f"Too many failed logins: wait {max(1.0, wait):.0f} s.", 429)
     user = await asyncio.to_thread(ctx.users.verify, name, password)
     if user is None:
-        ctx.throttle.failed(*keys)
+        ctx.throttle.still_failed(user_key, peer_key)
         ctx.audit(
             "hmi_login_failed",
             f"{name[:32] or '?'} from {peer}",
@@ -302,7 +354,8 @@ async def login(request: Request) -> Response:
             reason="wrong user name or password",
         )
         return login_page(request, "Wrong user name or password.", 401)
-    ctx.throttle.succeeded(*keys)
+    ctx.throttle.succeeded(user_key, begun=(peer_key,))
+    ctx.end_session(request.cookies.get(SESSION_COOKIE))  # a session from before: over
     session = ctx.sessions.create(user.name, peer)
     ctx.audit("hmi_login", f"{user.name}@hmi", "login", new=user.role, reason=f"from {peer}")
     response = RedirectResponse(_safe_next(form.get("next")), status_code=303)
@@ -331,7 +384,7 @@ async def logout(request: Request) -> Response:
     token = form.get("csrf") or request.headers.get("x-csrf-token")
     if not same_token(token, who.session.csrf):
         return _error(403, "missing or wrong CSRF token (reload the page)")
-    ctx.sessions.end(who.session.id)
+    ctx.end_session(who.session.id)
     ctx.audit("hmi_logout", who.by, "logout")
     response = RedirectResponse("/login", status_code=303)
     response.delete_cookie(SESSION_COOKIE, path="/")

@@ -19,7 +19,7 @@ import asyncio
 import contextlib
 import logging
 import time
-from collections import deque
+from collections import OrderedDict, deque
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any, Final
@@ -28,16 +28,22 @@ from apc_gateway.console.client import CommandResult, Console, ConsoleError
 from apc_gateway.console.fabric import Subscription
 from apc_gateway.telemetry.audit_records import audit_record
 
+from .ingress import RejectedError, check_names, clean_record, clean_state
 from .journal import Journal, alarm_id, is_alarm
 
-__all__ = ["EVENTS_PER_LOOP", "FleetHub", "Listener", "LoopView", "summary"]
+__all__ = ["EVENTS_PER_LOOP", "MAX_LOOPS", "FleetHub", "Listener", "LoopView", "summary"]
 
 _log = logging.getLogger(__name__)
 
 EVENTS_PER_LOOP: Final = 500
 """Events the hub keeps per loop (the alarm list, the faceplate's event list)."""
 
+MAX_LOOPS: Final = 5000
+"""Loops the hub keeps at most (a peer inventing names must not exhaust the memory); beyond
+it the hub forgets the loop it heard from longest ago."""
+
 _OVERVIEW_EVERY_S: Final = 0.5
+_REJECT_LOG_EVERY_S: Final = 60.0
 
 
 @dataclass
@@ -125,10 +131,14 @@ class Listener:
         event, every HMI audit record).
     maxsize : int
         Messages kept for a slow browser; the oldest are dropped.
+    owner : str
+        The session the stream belongs to (streams per session are limited).
     """
 
-    def __init__(self, site: str | None, loop: str | None, maxsize: int = 2000) -> None:
-        self.site, self.loop = site, loop
+    def __init__(
+        self, site: str | None, loop: str | None, maxsize: int = 2000, owner: str = ""
+    ) -> None:
+        self.site, self.loop, self.owner = site, loop, owner
         self.queue: asyncio.Queue[tuple[str, Any] | None] = asyncio.Queue(maxsize)
         self.dropped = 0
         self._sent: dict[tuple[str, str], float] = {}
@@ -202,7 +212,7 @@ class FleetHub:
         self.state_every = state_every
         self.retry_s = retry_s
         self._opener = opener or (lambda c, f: Console.open(c, config_file=f, user="hmi"))
-        self.views: dict[tuple[str, str], LoopView] = {}
+        self.views: OrderedDict[tuple[str, str], LoopView] = OrderedDict()
         self.acks: dict[str, dict[str, Any]] = {}
         self.listeners: set[Listener] = set()
         self.console: Console | None = None
@@ -211,6 +221,8 @@ class FleetHub:
         self._task: asyncio.Task[None] | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
         self._stopping = False
+        self.rejected = 0
+        self._reject_logged: dict[str, float] = {}
 
     # -------------------------------------------------------------- lifetime
     async def start(self) -> None:
@@ -244,18 +256,19 @@ class FleetHub:
                 await asyncio.sleep(self.retry_s)
                 continue
             self.console = console
-        try:
-            self._sub = await asyncio.to_thread(
-                self.console.watch,
-                None,
-                None,
-                self._from_zenoh,
-                replay_events=256,
-                on_alive=self._alive_from_zenoh,
-            )
-        except ConsoleError as exc:
-            self._set_fabric(f"cannot watch the loops: {exc}")
-            raise
+        while self._sub is None:
+            try:
+                self._sub = await asyncio.to_thread(
+                    self.console.watch,
+                    None,
+                    None,
+                    self._from_zenoh,
+                    replay_events=256,
+                    on_alive=self._alive_from_zenoh,
+                )
+            except Exception as exc:  # a ConsoleError, or a peer's malformed replay
+                self._set_fabric(f"cannot watch the loops: {str(exc)[:200]}")
+                await asyncio.sleep(self.retry_s)
         self._set_fabric("connected")
         while True:
             await self.refresh_states()
@@ -281,8 +294,15 @@ class FleetHub:
             return
         now = time.time()
         for reply in replies:
+            try:
+                check_names(reply.site, reply.loop)
+                state = None if reply.state is None else clean_state(reply.state)
+            except RejectedError as exc:
+                self._reject("state", reply.site, reply.loop, exc)
+                continue
             view = self._view(reply.site, reply.loop)
-            view.state, view.state_error, view.state_time = reply.state, reply.error, now
+            view.state, view.state_time = state, now
+            view.state_error = str(reply.error)[:500]
             if reply.state is not None and not view.alive:
                 view.alive = True  # answered: alive even if the token was missed
             self._broadcast_state(view)
@@ -301,12 +321,49 @@ class FleetHub:
                 loop.call_soon_threadsafe(self._on_alive, site, loop_name, alive)
 
     def _view(self, site: str, loop: str) -> LoopView:
-        view = self.views.get((site, loop))
-        if view is None:
-            view = self.views[(site, loop)] = LoopView(site, loop)
+        """The view of site/loop, created if new.
+
+        Beyond :data:`MAX_LOOPS` the one heard from longest ago goes, so that a peer
+        inventing names cannot crowd out the real loops, which keep publishing.
+        """
+        key = (site, loop)
+        view = self.views.get(key)
+        if view is not None:
+            self.views.move_to_end(key)
+            return view
+        if len(self.views) >= MAX_LOOPS:
+            (old_site, old_loop), _ = self.views.popitem(last=False)
+            why = RejectedError(f"more than {MAX_LOOPS} loops: forgetting the quietest")
+            self._reject("loop", old_site, old_loop, why)
+        view = self.views[key] = LoopView(site, loop)
         return view
 
+    def _reject(self, what: str, site: Any, loop: Any, exc: Exception) -> None:
+        """Count a rejected record; one log line per kind of trouble and minute."""
+        self.rejected += 1
+        reason = str(exc)
+        now = time.monotonic()
+        if now - self._reject_logged.get(reason, -1e9) < _REJECT_LOG_EVERY_S:
+            return
+        if len(self._reject_logged) > 1000:
+            self._reject_logged.clear()
+        self._reject_logged[reason] = now
+        _log.warning(
+            "ignoring a %s from the fabric (%r/%r): %s (%d ignored so far; the same reason "
+            "is logged once a minute)",
+            what,
+            str(site)[:80],
+            str(loop)[:80],
+            reason,
+            self.rejected,
+        )
+
     def _on_alive(self, site: str, loop: str, alive: bool) -> None:
+        try:
+            check_names(site, loop)
+        except RejectedError as exc:
+            self._reject("liveliness token", site, loop, exc)
+            return
         view = self._view(site, loop)
         view.alive = alive
         for listener in list(self.listeners):
@@ -315,9 +372,13 @@ class FleetHub:
         self._broadcast_summary(view, force=True)
 
     def _on_record(self, stream: str, record: dict[str, Any]) -> None:
-        site, loop = str(record.get("site", "")), str(record.get("loop", ""))
-        if not site or not loop:
+        try:
+            record = clean_record(stream, record)
+        except RejectedError as exc:
+            named = record if isinstance(record, dict) else {}
+            self._reject(f"{stream} record", named.get("site"), named.get("loop"), exc)
             return
+        site, loop = record["site"], record["loop"]
         view = self._view(site, loop)
         if stream == "telemetry":
             view.telemetry = record
@@ -384,12 +445,19 @@ class FleetHub:
             if listener.overview:
                 listener.put("audit", dict(record))
 
-    def listen(self, site: str | None, loop: str | None) -> Listener:
-        """A new stream (remove it with :meth:`unlisten`)."""
-        listener = Listener(site, loop)
+    def listen(self, site: str | None, loop: str | None, owner: str = "") -> Listener:
+        """A new stream of session `owner` (remove it with :meth:`unlisten`)."""
+        listener = Listener(site, loop, owner=owner)
         self.listeners.add(listener)
         listener.put("fabric", {"status": self.fabric_status})
         return listener
+
+    def end_streams(self, owner: str) -> int:
+        """End every stream of session `owner` (logged out); how many."""
+        doomed = [x for x in self.listeners if x.owner == owner]
+        for listener in doomed:
+            listener.close()
+        return len(doomed)
 
     def unlisten(self, listener: Listener) -> None:
         """Forget a stream."""
@@ -437,14 +505,35 @@ class FleetHub:
             now=now,
         )
         ack = {"id": key, "site": event.get("site"), "loop": event.get("loop"), "by": by}
+        self._on_loop(self._announce_ack, {**ack, "at": now}, record)
+        return record
+
+    def _announce_ack(self, ack: dict[str, Any], record: dict[str, Any]) -> None:
+        site, loop = str(ack["site"]), str(ack["loop"])
         for listener in list(self.listeners):
-            if listener.wants(str(event.get("site")), str(event.get("loop"))):
-                listener.put("ack", {**ack, "at": now})
+            if listener.wants(site, loop):
+                listener.put("ack", ack)
         self.broadcast_audit(record)
-        view = self.views.get((str(event.get("site")), str(event.get("loop"))))
+        view = self.views.get((site, loop))
         if view is not None:
             self._broadcast_summary(view, force=True)
-        return record
+
+    def _on_loop(self, fn: Callable[..., None], *args: Any) -> None:
+        """Call `fn` on the hub's asyncio loop: the streams' queues are not thread-safe.
+
+        :meth:`acknowledge` runs in a worker thread (its SQLite write); a queue's waiter
+        woken from there would wait for the loop's next unrelated event.
+        """
+        loop = self._loop
+        try:
+            running: asyncio.AbstractEventLoop | None = asyncio.get_running_loop()
+        except RuntimeError:
+            running = None
+        if loop is None or running is loop:
+            fn(*args)
+        else:
+            with contextlib.suppress(RuntimeError):  # the loop is closing
+                loop.call_soon_threadsafe(fn, *args)
 
     async def command(
         self,
@@ -481,4 +570,11 @@ class FleetHub:
         except Exception as exc:  # a TelemetryError of the session
             _log.warning("telemetry replay of %s/%s failed: %s", site, loop, exc)
             return []
-        return [r for rep in replays for r in rep.records]
+        out = []
+        for rep in replays:
+            for record in rep.records:
+                try:
+                    out.append(clean_record("telemetry", record))
+                except RejectedError as exc:
+                    self._reject("replayed telemetry record", site, loop, exc)
+        return out
