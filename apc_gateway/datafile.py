@@ -162,7 +162,7 @@ def read_datafile(path: str | Path) -> DataFile:
     """
     where = str(path)
     try:
-        text = Path(path).read_text(encoding="utf-8")
+        text = Path(path).read_text(encoding="utf-8-sig")  # a BOM (Excel, Notepad) is fine
     except (OSError, UnicodeDecodeError) as exc:
         raise DataFileError(f"{where}: cannot read: {exc}") from None
     lines = text.splitlines()
@@ -176,7 +176,10 @@ def read_datafile(path: str | Path) -> DataFile:
             key, _, value = body.partition(":")
             meta[key.strip()] = value.strip()
         k += 1
-    rows_text = list(csv.reader(lines[k:]))
+    try:
+        rows_text = list(csv.reader(lines[k:]))
+    except csv.Error as exc:  # a cell over the csv module's field limit, a stray quote
+        raise DataFileError(f"{where}: not CSV: {exc}") from None
     if not rows_text:
         raise DataFileError(f"{where}:{k + 1}: the header row is missing")
     columns = []
@@ -187,6 +190,15 @@ def read_datafile(path: str | Path) -> DataFile:
         columns.append(Column(m.group(1), (m.group(2) or "").strip()))
     if not columns or columns[0].name != "time":
         raise DataFileError(f"{where}:{k + 1}: the first column must be 'time [s]'")
+    if columns[0].unit not in ("", "s"):
+        raise DataFileError(
+            f"{where}:{k + 1}: time is in {columns[0].unit!r}: the data format has 'time [s]'"
+        )
+    seen: set[str] = set()
+    for col in columns:
+        if col.name in seen:
+            raise DataFileError(f"{where}:{k + 1}: column {col.name!r} appears twice")
+        seen.add(col.name)
     rows: list[list[Any]] = []
     for n, cells in enumerate(rows_text[1:], start=k + 2):
         if len(cells) != len(columns):
@@ -200,6 +212,8 @@ def read_datafile(path: str | Path) -> DataFile:
                 row.append(float(cell) if cell.strip() else math.nan)
             except ValueError:
                 raise DataFileError(f"{where}:{n}: {col.name}: {cell!r} is not a number") from None
+        if not math.isfinite(row[0]):
+            raise DataFileError(f"{where}:{n}: time: {cells[0]!r} is not a finite number")
         rows.append(row)
     return DataFile(columns, rows, meta)
 

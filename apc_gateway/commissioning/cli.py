@@ -27,6 +27,16 @@ def _positive(text: str) -> float:
     return value
 
 
+def _finite(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a number, got {text!r}") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"must be a finite number, got {text}")
+    return value
+
+
 def add_commissioning_parsers(sub: Any) -> None:
     """Add ``steptest`` and ``identify`` to the subparsers of ``apc-gateway``."""
     st = sub.add_parser(
@@ -103,8 +113,8 @@ def add_commissioning_parsers(sub: Any) -> None:
         metavar="SHARE",
         help="share of the data (at its end) held out for validation (default 0.3)",
     )
-    idf.add_argument("--from", dest="start", type=float, metavar="S", help="use rows from S s")
-    idf.add_argument("--to", dest="end", type=float, metavar="S", help="use rows up to S s")
+    idf.add_argument("--from", dest="start", type=_finite, metavar="S", help="use rows from S s")
+    idf.add_argument("--to", dest="end", type=_finite, metavar="S", help="use rows up to S s")
     idf.add_argument(
         "--fill-gaps",
         type=int,

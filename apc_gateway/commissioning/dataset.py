@@ -111,6 +111,15 @@ def identification_data(
             f"the data has no column {', '.join(missing)} (the loop's signals: outputs "
             f"{', '.join(outputs)}, inputs {', '.join(inputs)})"
         )
+    units = {c.name: c.unit for c in df.columns}
+    for role, signals in (("y", cfg.outputs), ("u", cfg.inputs)):
+        for sig in signals:
+            got = units[f"{role}.{sig.name}"]
+            if got and sig.unit and got != sig.unit:
+                raise IdentificationError(
+                    f"column {role}.{sig.name} is in {got!r}, the loop's {sig.name} in "
+                    f"{sig.unit!r}: record in the loop's units"
+                )
     T = cfg.period_s
     period = df.meta.get("period_s")
     if period is not None:
@@ -198,6 +207,13 @@ def _no_gaps(
                 "(--from/--to)"
             )
     dt = np.diff(rel[lo:hi])
+    back = np.flatnonzero(dt <= 0)
+    if back.size:
+        k = int(back[0]) + lo
+        raise IdentificationError(
+            f"time does not increase: {df.rows[k][0]!r} s in row {k + 1}, "
+            f"{df.rows[k + 1][0]!r} s in row {k + 2} ({back.size} such rows)"
+        )
     periods = np.rint(dt / T).astype(int)
     on_grid = np.abs(dt - periods * T) <= 0.45 * T
     bad = np.flatnonzero((dt > 1.9 * T) | (dt <= 0))

@@ -203,8 +203,8 @@ def identify_command(args: argparse.Namespace) -> int:
     if args.plot is not None:
         try:
             plot_note = _plot(args.plot, res, data, outputs, [o.unit for o in cfg.outputs])
-        except OSError as exc:
-            return _fail(f"--plot {args.plot}: {exc}")
+        except (OSError, ValueError) as exc:  # ValueError: a suffix matplotlib cannot write
+            return _fail(f"--plot {args.plot}: {exc}: nothing written")
     if args.model_out is not None:
         try:
             text = model_toml(res, data, cfg, args.data.name)
