@@ -100,6 +100,13 @@ def model_toml(res: Any, data: Any, cfg: Any, source: str) -> str:
                 f"the model's operating point {o.name} = {y0[i]:.6g} (its rest for the first "
                 f"inputs of the data) is outside the output's range [{lo:g}, {hi:g}]"
             )
+    n = res.A.shape[0]
+    companion = np.zeros((n * r, n * r))
+    companion[:r, :] = np.concatenate(list(res.A), axis=1)
+    companion[r:, :-r] = np.eye((n - 1) * r)
+    radius = float(np.max(np.abs(np.linalg.eigvals(companion))))
+    if not radius < 1.0:  # the emulator and the simulator refuse such a file
+        raise ValueError(f"the model is unstable (largest pole |z| = {radius:.6g}, must be < 1)")
     noise = float(np.mean(np.std(res.y_val - res.y_sim, axis=0)))
     block = format_prior(res.A, res.B).split("\n", 1)[1]
     outs = "\n".join(
@@ -112,7 +119,7 @@ def model_toml(res: Any, data: Any, cfg: Any, source: str) -> str:
         f"range = [{p.range[0]!r}, {p.range[1]!r}]\nu0 = {float(u0[j])!r}\n"
         for j, p in enumerate(cfg.inputs)
     )
-    return (
+    text = (
         f"# ARX model identified by apc-gateway identify from {source}\n"
         f"# y(k) - y0 = sum A_i (y(k-i) - y0) + sum B_i (u(k-i) - u0) + noise\n"
         "# noise_std: the spread of the validation's simulation error\n"
@@ -120,6 +127,7 @@ def model_toml(res: Any, data: Any, cfg: Any, source: str) -> str:
         f"{block}\n"
         f"{outs}\n{ins}"
     )
+    return text
 
 
 def _plot(path: Path, res: Any, data: Any, outputs: list[str], units: list[str]) -> str | None:

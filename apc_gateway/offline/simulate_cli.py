@@ -186,6 +186,13 @@ def run_simulate(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
         return 2
+    if args.plant is not None and (args.plant == "identified" or args.plant.startswith("arx:")):
+        print(
+            f"apc-gateway simulate: --plant {args.plant} needs a loop file (and --scenario): "
+            "without one the plant is drone, arx or all",
+            file=sys.stderr,
+        )
+        return 2
     args.plant = args.plant or "all"
 
     scenarios = {

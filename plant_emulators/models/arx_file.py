@@ -42,6 +42,7 @@ from .base import ModelError
 
 __all__ = ["ArxModelSpec", "ArxSignal", "load_arx_model", "parse_arx_model"]
 
+_MIN_SAMPLE_TIME_S = 1e-3
 _NAME = re.compile(r"^[A-Za-z][A-Za-z0-9_]{0,31}$")
 
 
@@ -168,9 +169,10 @@ def _signals(doc: dict[str, Any], key: str, rest: str, where: str) -> tuple[ArxS
             raise ModelError(f"{at}.{rest}: must be a finite number")
         if not rng[0] <= value <= rng[1]:
             raise ModelError(f"{at}.{rest}: {value:g} is outside its range")
-        out.append(
-            ArxSignal(name, str(item.get("unit", "")), float(rng[0]), float(rng[1]), float(value))
-        )
+        unit = item.get("unit", "")
+        if not isinstance(unit, str) or any(ord(ch) < 32 for ch in unit):
+            raise ModelError(f"{at}.unit: must be a string of one line, got {unit!r}")
+        out.append(ArxSignal(name, unit, float(rng[0]), float(rng[1]), float(value)))
     names = [s.name for s in out]
     if len(set(names)) != len(names):
         raise ModelError(f"{where}: [[{key}]]: names repeat")
@@ -211,9 +213,24 @@ def parse_arx_model(doc: dict[str, Any], where: str = "model") -> ArxModelSpec:
     T = doc.get("sample_time_s")
     if not isinstance(T, int | float) or isinstance(T, bool) or not (math.isfinite(T) and T > 0):
         raise ModelError(f"{where}: sample_time_s: must be a number of seconds > 0")
+    if T < _MIN_SAMPLE_TIME_S:
+        raise ModelError(
+            f"{where}: sample_time_s: {T:g} s is below {_MIN_SAMPLE_TIME_S:g} s (1 ms): the "
+            "emulator could not keep up with it"
+        )
     noise = doc.get("noise_std", 0.0)
-    if not isinstance(noise, int | float) or not (math.isfinite(noise) and noise >= 0):
+    if (
+        not isinstance(noise, int | float)
+        or isinstance(noise, bool)
+        or not (math.isfinite(noise) and noise >= 0)
+    ):
         raise ModelError(f"{where}: noise_std: must be a number >= 0")
+    for o in outputs:
+        if noise >= o.high - o.low:
+            raise ModelError(
+                f"{where}: noise_std: {noise:g} is not below the width of output {o.name}'s "
+                f"range [{o.low:g}, {o.high:g}]"
+            )
     name = doc.get("name", "arx")
     if not isinstance(name, str) or not _NAME.match(name):
         raise ModelError(f"{where}: name: must be a word, got {name!r}")
@@ -224,7 +241,22 @@ def parse_arx_model(doc: dict[str, Any], where: str = "model") -> ArxModelSpec:
         raise ModelError(
             f"{where}: A: the model has no steady state (I - sum A is singular)"
         ) from None
+    radius = _spectral_radius(A)
+    if not radius < 1.0:
+        raise ModelError(
+            f"{where}: A: the model is unstable (largest pole |z| = {radius:.6g}, must be < 1): "
+            "its outputs would grow without bound"
+        )
     return spec
+
+
+def _spectral_radius(A: np.ndarray) -> float:
+    """Largest pole magnitude of ``y(k) = sum_i A_i y(k-i)`` (its companion matrix)."""
+    n, r, _ = A.shape
+    companion = np.zeros((n * r, n * r))
+    companion[:r, :] = np.concatenate(list(A), axis=1)
+    companion[r:, :-r] = np.eye((n - 1) * r)
+    return float(np.max(np.abs(np.linalg.eigvals(companion))))
 
 
 def load_arx_model(path: str | Path) -> ArxModelSpec:
@@ -237,7 +269,7 @@ def load_arx_model(path: str | Path) -> ArxModelSpec:
     """
     p = Path(path)
     try:
-        doc = tomllib.loads(p.read_text(encoding="utf-8"))
+        doc = tomllib.loads(p.read_text(encoding="utf-8-sig"))  # a BOM is fine
     except OSError as exc:
         raise ModelError(f"{p}: cannot read: {exc.strerror or exc}") from None
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
