@@ -195,7 +195,7 @@ def run_cmd(args: argparse.Namespace) -> int:
 def run_status(args: argparse.Namespace) -> int:
     """``apc-gateway status [SITE/LOOP|SITE/*]``."""
     from .client import ConsoleError, parse_target
-    from .format import format_state
+    from .format import format_state_checked
 
     try:
         target = parse_target(args.target, wildcard=True)
@@ -224,9 +224,14 @@ def run_status(args: argparse.Namespace) -> int:
                 ]
             )
         )
-    else:
-        print("\n".join(format_state(r) for r in replies))
-    return 0 if all(r.state is not None for r in replies) else 1
+        return 0 if all(r.state is not None for r in replies) else 1
+    shown = [format_state_checked(r) for r in replies]
+    print("\n".join(text for text, _ in shown))
+    return (
+        0
+        if all(r.state is not None and ok for r, (_, ok) in zip(replies, shown, strict=True))
+        else 1
+    )
 
 
 def run_events(args: argparse.Namespace) -> int:

@@ -20,7 +20,6 @@ not ``apc/**``: the gateway's access control admits only those (docs/zenoh-secur
 
 from __future__ import annotations
 
-import json
 import logging
 import threading
 import time
@@ -31,8 +30,10 @@ from typing import Any
 import zenoh
 
 from apc_gateway.telemetry.records import (
+    PayloadError,
     alive_key,
     command_key,
+    decode_record,
     events_key,
     state_key,
     telemetry_key,
@@ -165,11 +166,11 @@ class Fabric:
             if reply.ok is not None:
                 s, lp = _split(str(reply.ok.key_expr))
                 try:
-                    state = json.loads(reply.ok.payload.to_bytes())
-                except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-                    out.append(StateReply(s, lp, None, f"state is not JSON: {exc}"))
+                    state = decode_record(reply.ok.payload.to_bytes())
+                except PayloadError as exc:
+                    out.append(StateReply(s, lp, None, f"unusable state: {exc}"))
                     continue
-                out.append(StateReply(s, lp, state if isinstance(state, dict) else None))
+                out.append(StateReply(s, lp, state))
             elif reply.err is not None:
                 text = reply.err.payload.to_string()
                 out.append(StateReply(site or "?", loop or "?", None, text))
@@ -317,8 +318,10 @@ class Fabric:
                 try:
                     s, lp = _split(str(sample.key_expr))
                     on_record(stream, s, lp, sample.payload.to_bytes())
-                except Exception:  # never kill a zenoh thread
-                    _log.exception("%s callback failed", stream)
+                except Exception as exc:  # never kill a zenoh thread; no traceback either
+                    _log.warning(
+                        "%s sample skipped: %s: %s", stream, type(exc).__name__, str(exc)[:200]
+                    )
 
             return on_sample
 
@@ -327,8 +330,8 @@ class Fabric:
                 s, lp = _split(str(sample.key_expr))
                 if on_alive is not None:
                     on_alive(s, lp, sample.kind == zenoh.SampleKind.PUT)
-            except Exception:
-                _log.exception("liveliness callback failed")
+            except Exception as exc:
+                _log.warning("liveliness sample skipped: %s: %s", type(exc).__name__, exc)
 
         keys = {"telemetry": telemetry_key, "events": events_key}
         try:

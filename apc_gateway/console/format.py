@@ -7,16 +7,21 @@ import time
 from collections.abc import Mapping
 from typing import Any
 
+from apc_gateway.telemetry.records import printable
+
 from .client import CommandResult
 from .fabric import StateReply
 
-__all__ = ["format_event", "format_result", "format_state"]
+__all__ = ["format_event", "format_result", "format_state", "format_state_checked"]
 
 
 def _num(value: Any, spec: str = ".4g") -> str:
-    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+    if isinstance(value, bool) or not isinstance(value, int | float):
         return "-"
-    return format(value, spec)
+    try:
+        return format(value, spec) if math.isfinite(value) else "-"
+    except (OverflowError, ValueError):  # an integer too large for a float
+        return "-"
 
 
 def _range(r: Any) -> str:
@@ -26,7 +31,25 @@ def _range(r: Any) -> str:
 
 
 def format_state(reply: StateReply) -> str:
-    """A loop's state as a few aligned lines (mode, CV/MV table, model health, faults)."""
+    """A loop's state as a few aligned lines (mode, CV/MV table, model health, faults).
+
+    A state whose fields have the wrong types (a hostile or broken answer) prints as one
+    line saying so; control characters are escaped.
+    """
+    text, _ = format_state_checked(reply)
+    return text
+
+
+def format_state_checked(reply: StateReply) -> tuple[str, bool]:
+    """:func:`format_state` and whether the state was usable."""
+    try:
+        return "\n".join(printable(line) for line in _format_state(reply).split("\n")), True
+    except (AttributeError, TypeError, ValueError, KeyError, OverflowError, IndexError) as exc:
+        head = printable(f"{reply.site}/{reply.loop}")
+        return f"{head}  UNUSABLE STATE: {type(exc).__name__}: {printable(str(exc))[:200]}", False
+
+
+def _format_state(reply: StateReply) -> str:
     head = f"{reply.site}/{reply.loop}"
     if reply.state is None:
         return f"{head}  ERROR  {reply.error}"
@@ -108,16 +131,21 @@ def format_result(target: str, description: str, result: CommandResult) -> str:
 
 
 def format_event(event: Mapping[str, Any]) -> str:
-    """One line per event: time, site/loop, severity, kind, message."""
+    """One line per event: time, site/loop, severity, kind, message (control chars escaped)."""
     t = event.get("time")
-    stamp = (
-        time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(t)) + f".{int((t % 1) * 1000):03d}"
-        if isinstance(t, int | float) and math.isfinite(t)
-        else "-"
-    )
-    who = (event.get("data") or {}).get("who")
+    try:
+        stamp = (
+            time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(t)) + f".{int((t % 1) * 1000):03d}"
+            if isinstance(t, int | float) and not isinstance(t, bool) and math.isfinite(t)
+            else "-"
+        )
+    except (OverflowError, OSError, ValueError):
+        stamp = "-"
+    data = event.get("data")
+    who = data.get("who") if isinstance(data, Mapping) else None
     tail = f"  [{who}]" if who else ""
-    return (
+    severity = str(event.get("severity", "?"))
+    return printable(
         f"{stamp}  {event.get('site')}/{event.get('loop')}  #{event.get('seq')}  "
-        f"{event.get('severity', '?'):7s} {event.get('kind')}: {event.get('message')}{tail}"
+        f"{severity:7s} {event.get('kind')}: {event.get('message')}{tail}"
     )

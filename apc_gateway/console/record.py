@@ -18,7 +18,6 @@ as in the CSV header (``y.y1 [V]``), the metadata in the schema's metadata.
 
 from __future__ import annotations
 
-import json
 import logging
 import math
 import queue
@@ -36,6 +35,12 @@ from apc_gateway.datafile import (
     read_datafile,
     telemetry_columns,
     telemetry_row,
+)
+from apc_gateway.telemetry.records import (
+    PayloadError,
+    decode_record,
+    telemetry_problem,
+    validate_name,
 )
 
 from .fabric import Fabric
@@ -283,12 +288,15 @@ class Recording:
     # ---------------------------------------------------------------- inside
     def _take(self, site: str, loop: str, payload: bytes) -> LoopRecording | None:
         try:
-            record = json.loads(payload)
-            if not isinstance(record, dict):
-                raise ValueError("not a JSON object")
-        except (ValueError, UnicodeDecodeError) as exc:
+            validate_name(site, "site")
+            validate_name(loop, "loop")
+            record = decode_record(payload)
+            problem = telemetry_problem(record)
+            if problem is not None:
+                raise PayloadError(problem)
+        except ValueError as exc:  # PayloadError, a key that is no site/loop name
             self.stats.malformed += 1
-            _log.warning("malformed telemetry from %s/%s: %s", site, loop, exc)
+            _log.warning("malformed telemetry from %r/%r skipped: %s", site, loop, exc)
             return None
         key = f"{site}/{loop}"
         rec = self.stats.loops.get(key)

@@ -23,7 +23,6 @@ restarted meanwhile: the end of the previous stream is reported as a gap (``last
 
 from __future__ import annotations
 
-import json
 import logging
 import math
 import queue
@@ -33,6 +32,12 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
+from apc_gateway.telemetry.records import (
+    PayloadError,
+    decode_record,
+    event_problem,
+    telemetry_problem,
+)
 from apc_gateway.telemetry.replay import Replay
 
 from .store import Gap, Row, SqlStore, StoreError, StreamState
@@ -207,16 +212,16 @@ class Recorder:
     def _take(self, stream: str, site: str, loop: str, payload: bytes) -> None:
         self.stats.received += 1
         try:
-            rec = json.loads(payload)
-            seq, t = rec["seq"], float(rec["time"])
-            if isinstance(seq, bool) or not isinstance(seq, int) or seq < 0:
-                raise ValueError(f"bad seq {seq!r}")
-            if rec.get("site") != site or rec.get("loop") != loop or not math.isfinite(t):
-                raise ValueError("site, loop or time do not match the key")
-        except (ValueError, KeyError, TypeError, UnicodeDecodeError) as exc:
+            rec = decode_record(payload)
+            problem = _problem(stream, rec)
+            if problem is not None:
+                raise PayloadError(problem)
+            if rec.get("site") != site or rec.get("loop") != loop:
+                raise PayloadError("site or loop do not match the key")
+        except PayloadError as exc:
             self.stats.malformed += 1
             if self.stats.malformed == 1:
-                _log.warning("malformed %s record from %s/%s ignored: %s", stream, site, loop, exc)
+                _log.warning("malformed %s record from %r/%r ignored: %s", stream, site, loop, exc)
             return
         if (site, loop) not in self._known_loops:
             self._known_loops.add((site, loop))
@@ -315,7 +320,15 @@ class Recorder:
             st.next_seq = 0
             st.last_time = -math.inf
         st.started = rep.started
-        for rec in sorted(rep.records, key=lambda r: r["seq"]):
+        usable = []
+        for rec in rep.records:
+            problem = _problem(key[2], rec)
+            if problem is None:
+                usable.append(rec)
+                continue
+            self.stats.malformed += 1
+            _log.warning("%s/%s %s: replayed record ignored: %s", *key, problem)
+        for rec in sorted(usable, key=lambda r: r["seq"]):
             seq = rec["seq"]
             if seq < st.next_seq or (upto is not None and seq >= upto):
                 continue
@@ -416,3 +429,15 @@ class Recorder:
             return
         if any(done.values()):
             _log.info("retention: %s", ", ".join(f"{k} {v}" for k, v in done.items()))
+
+
+def _problem(stream: str, rec: dict[str, Any]) -> str | None:
+    """Why a record cannot be stored (the columns need seq, time, mode/kind/severity)."""
+    if stream != "telemetry":
+        return event_problem(rec)
+    problem = telemetry_problem(rec)
+    if problem is None and rec.get("seq") is None:
+        problem = "seq: missing"
+    if problem is None and not isinstance(rec.get("mode"), str):
+        problem = f"mode: {rec.get('mode')!r} is not text"
+    return problem

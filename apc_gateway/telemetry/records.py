@@ -44,21 +44,27 @@ __all__ = [
     "EVENT_JSON_SCHEMA",
     "EVENT_SCHEMA",
     "KEY_PREFIX",
+    "MAX_PAYLOAD_BYTES",
     "MODES",
     "NAME_PATTERN",
     "QUALITIES",
     "SEVERITIES",
     "TELEMETRY_JSON_SCHEMA",
     "TELEMETRY_SCHEMA",
+    "PayloadError",
     "alive_key",
     "command_key",
+    "decode_record",
     "encode",
     "encode_cycle_record",
+    "event_problem",
     "event_record",
     "events_key",
     "key_expr",
+    "printable",
     "state_key",
     "telemetry_key",
+    "telemetry_problem",
     "telemetry_record",
     "to_jsonable",
     "validate_name",
@@ -90,6 +96,156 @@ _KIND_PATTERN = r"^[a-z][a-z0-9_]*$"
 _KIND_RE = re.compile(_KIND_PATTERN)
 
 _STREAMS = ("telemetry", "events", "alive", "state")
+
+MAX_PAYLOAD_BYTES: Final = 1 << 20
+"""Largest record a reader decodes (1 MiB; a cycle's record is well under 10 kB)."""
+
+_SIGNAL_RE = re.compile(r"^[A-Za-z0-9_:-]{1,64}$")
+
+
+class PayloadError(ValueError):
+    """A received sample is not a usable record (the message says why, one line)."""
+
+
+def decode_record(payload: bytes, *, max_bytes: int = MAX_PAYLOAD_BYTES) -> dict[str, Any]:
+    """Decode one received sample as a JSON object, refusing hostile payloads.
+
+    Parameters
+    ----------
+    payload : bytes
+    max_bytes : int
+        Larger payloads are refused before decoding.
+
+    Returns
+    -------
+    dict
+
+    Raises
+    ------
+    PayloadError
+        Too large, not UTF-8, not JSON, nested too deeply, or not an object.
+    """
+    if len(payload) > max_bytes:
+        raise PayloadError(f"payload of {len(payload)} bytes is over {max_bytes} bytes")
+    try:
+        record = json.loads(payload)
+    except UnicodeDecodeError as exc:
+        raise PayloadError(f"not UTF-8: {exc.reason} at byte {exc.start}") from None
+    except json.JSONDecodeError as exc:
+        raise PayloadError(f"not JSON: {exc}") from None
+    except RecursionError:
+        raise PayloadError("not JSON: nested too deeply") from None
+    except ValueError as exc:  # e.g. an integer literal with more than 4300 digits
+        raise PayloadError(f"not JSON: {exc}") from None
+    if not isinstance(record, dict):
+        raise PayloadError(f"not a JSON object but {type(record).__name__}")
+    return record
+
+
+def _number(value: Any) -> bool:
+    return (
+        not isinstance(value, bool)
+        and isinstance(value, int | float)
+        and math.isfinite(float(value) if abs(value) < 1e308 else math.inf)
+    )
+
+
+def telemetry_problem(record: Mapping[str, Any]) -> str | None:
+    """What makes a decoded telemetry record unusable for a reader, or ``None``.
+
+    Checks the fields readers use: ``time`` a finite number; ``seq`` a whole number
+    ``>= 0`` (or absent); ``mode`` text; ``y``, ``ysp``, ``u`` and ``prediction_error``
+    objects of signal name -> finite number or null; ``quality`` signal name -> text.
+
+    Parameters
+    ----------
+    record : Mapping
+
+    Returns
+    -------
+    str or None
+        One line naming the field, or ``None`` when the record is usable.
+    """
+    if not _number(record.get("time")):
+        return f"time: {_short(record.get('time'))} is not a finite number"
+    seq = record.get("seq")
+    if seq is not None and (isinstance(seq, bool) or not isinstance(seq, int) or seq < 0):
+        return f"seq: {_short(seq)} is not a whole number >= 0"
+    if seq is not None and seq >= 1 << 63:
+        return f"seq: {_short(seq)} is too large"
+    mode = record.get("mode")
+    if mode is not None and (not isinstance(mode, str) or not mode.isprintable()):
+        return f"mode: {_short(mode)} is not text"
+    for field in ("y", "ysp", "u", "prediction_error", "quality"):
+        values = record.get(field)
+        if values is None:
+            continue
+        if not isinstance(values, Mapping):
+            return f"{field}: {_short(values)} is not an object"
+        for name, value in values.items():
+            if not _SIGNAL_RE.match(name):
+                return f"{field}: signal name {_short(name)} is not a word"
+            if field == "quality":
+                if not isinstance(value, str) or not value.isprintable():
+                    return f"quality.{name}: {_short(value)} is not text"
+            elif value is not None and not _number(value):
+                return f"{field}.{name}: {_short(value)} is not a finite number"
+    return None
+
+
+def event_problem(event: Mapping[str, Any]) -> str | None:
+    """What makes a decoded event unusable for a reader, or ``None``.
+
+    ``time`` a finite number, ``seq`` a whole number ``>= 0``, ``kind`` a word,
+    ``severity`` one of :data:`SEVERITIES`, ``message`` text (or absent).
+
+    Parameters
+    ----------
+    event : Mapping
+
+    Returns
+    -------
+    str or None
+    """
+    if not _number(event.get("time")):
+        return f"time: {_short(event.get('time'))} is not a finite number"
+    seq = event.get("seq")
+    if isinstance(seq, bool) or not isinstance(seq, int) or not 0 <= seq < 1 << 63:
+        return f"seq: {_short(seq)} is not a whole number >= 0"
+    kind = event.get("kind")
+    if not isinstance(kind, str) or _KIND_RE.match(kind) is None:
+        return f"kind: {_short(kind)} is not a word"
+    if event.get("severity") not in SEVERITIES:
+        return f"severity: {_short(event.get('severity'))} is not one of {', '.join(SEVERITIES)}"
+    if not isinstance(event.get("message", ""), str):
+        return f"message: {_short(event.get('message'))} is not text"
+    return None
+
+
+def printable(text: str) -> str:
+    """``text`` with control characters escaped: a publisher must not drive a terminal.
+
+    Parameters
+    ----------
+    text : str
+
+    Returns
+    -------
+    str
+        ``text`` itself when it has no control characters, else with them as escapes (ESC as x1b).
+    """
+    if text.isprintable():
+        return text
+    return "".join(ch if ch.isprintable() else repr(ch)[1:-1] for ch in text)
+
+
+def _short(value: Any, limit: int = 40) -> str:
+    """``repr`` of a received value, cut to ``limit`` characters."""
+    try:
+        text = repr(value)
+    except ValueError:  # an int too long for repr
+        text = f"<{type(value).__name__}>"
+    return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
 # --------------------------------------------------------------------------------------

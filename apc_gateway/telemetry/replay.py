@@ -217,6 +217,8 @@ def parse_replay(payload: bytes) -> Replay:
         doc = json.loads(payload)
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise ReplayError(f"replay is not JSON: {exc}") from None
+    except (RecursionError, ValueError):  # nested too deeply, an over-long integer
+        raise ReplayError("replay is not JSON: nested too deeply or a number too long") from None
     if not isinstance(doc, dict) or doc.get("schema") != REPLAY_SCHEMA:
         raise ReplayError(f"not a {REPLAY_SCHEMA} document")
     try:

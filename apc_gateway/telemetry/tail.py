@@ -29,7 +29,7 @@ import time
 from collections.abc import Mapping
 from typing import Any, TextIO
 
-from .records import validate_name
+from .records import PayloadError, decode_record, printable, telemetry_problem, validate_name
 from .zenoh_sink import ZenohListener, ZenohSettings
 
 __all__ = ["HEADER", "format_alive", "format_event", "format_telemetry", "tail"]
@@ -58,7 +58,10 @@ def _clock(t: Any) -> str:
 def _num(x: Any, fmt: str = ".4g") -> str:
     if isinstance(x, bool) or not isinstance(x, int | float):
         return "-"
-    return format(x, fmt)
+    try:
+        return format(x, fmt)
+    except (OverflowError, ValueError):  # an integer too large for a float
+        return "-"
 
 
 def _signals(values: Any, fmt: str = ".4g") -> str:
@@ -100,7 +103,7 @@ def format_telemetry(record: Mapping[str, Any], missed: int = 0) -> str:
         line += "  !quality " + ",".join(bad)
     if missed > 0:
         line += f"  [{missed} missed]"
-    return line
+    return printable(line)
 
 
 def format_event(event: Mapping[str, Any], missed: int = 0, *, colour: bool = False) -> str:
@@ -129,6 +132,7 @@ def format_event(event: Mapping[str, Any], missed: int = 0, *, colour: bool = Fa
         text += f"  {details if len(details) <= 120 else details[:117] + '...'}"
     if missed > 0:
         text += f"  [{missed} missed]"
+    text, label = printable(text), printable(label)
     head = f"{_clock(event.get('time'))}  {label:<{_LABEL_WIDTH}} EVENT    "
     if colour:
         return f"{head}{_COLOURS.get(severity, '')}{text}{_RESET}"
@@ -251,14 +255,16 @@ async def tail(
                 continue
             _, stream, s, lp, payload = item
             try:
-                record = json.loads(payload)
-                if not isinstance(record, dict):
-                    raise ValueError("not a JSON object")
-            except (ValueError, UnicodeDecodeError) as exc:
+                record = decode_record(payload)
+                problem = telemetry_problem(record) if stream == "telemetry" else None
+                if problem is not None:
+                    raise PayloadError(problem)
+            except PayloadError as exc:
+                where = printable(f"{s}/{lp}")
                 if json_lines:
-                    print(f"malformed {stream} sample from {s}/{lp}: {exc}", file=sys.stderr)
+                    print(f"malformed {stream} sample from {where}: {exc}", file=sys.stderr)
                 else:
-                    emit(f"?? malformed {stream} sample from {s}/{lp}: {exc}")
+                    emit(f"?? malformed {stream} sample from {where}: {exc}")
                 continue
             missed = 0
             seq = record.get("seq")
