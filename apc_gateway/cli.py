@@ -187,7 +187,7 @@ def _build_parser() -> argparse.ArgumentParser:
 
     add_commissioning_parsers(sub)
 
-    from apc_gateway.offline.simulate_cli import add_simulate_parser
+    from apc_gateway.simulate_parser import add_simulate_parser  # light: not apc_gateway.offline
 
     add_simulate_parser(sub)
 
@@ -443,7 +443,7 @@ def _cmd_router(args: argparse.Namespace) -> int:
     import threading
 
     from apc_gateway.telemetry.router import RouterSettings, run_router
-    from apc_gateway.telemetry.zenoh_sink import TelemetryError
+    from apc_gateway.telemetry.zenoh_sink import TelemetryError, ZenohConfigError
 
     listen = tuple(args.listen) if args.listen else None
     try:
@@ -461,6 +461,9 @@ def _cmd_router(args: argparse.Namespace) -> int:
         signal.signal(sig, lambda *_: stop.set())
     try:
         run_router(settings, stop)
+    except ZenohConfigError as exc:  # --config: missing or invalid (a user mistake)
+        print(f"apc-gateway router: --config: {exc}", file=sys.stderr)
+        return 2
     except TelemetryError as exc:
         print(f"apc-gateway router: {exc}", file=sys.stderr)
         return 1

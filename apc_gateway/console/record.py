@@ -141,6 +141,8 @@ def check_out(template: str, wildcard: bool) -> None:
     probe = out_path(template, "site", "loop")
     if not probe.parent.is_dir():
         raise RecordError(f"--out {template!r}: {probe.parent} is not a directory")
+    if probe.is_dir():
+        raise RecordError(f"--out {template!r}: {probe} is a directory, not a file")
     if probe.suffix == ".parquet":
         try:
             import pyarrow  # noqa: F401

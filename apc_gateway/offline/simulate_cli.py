@@ -6,53 +6,11 @@ import argparse
 import json
 import sys
 from pathlib import Path
-from typing import Any
 
-from apc_gateway.scenarios import help_epilog, names_for, unknown_scenario_message
+from apc_gateway.scenarios import names_for, unknown_scenario_message
+from apc_gateway.simulate_parser import add_simulate_parser
 
 __all__ = ["add_simulate_parser", "run_simulate"]
-
-
-def add_simulate_parser(sub: Any) -> None:
-    """Add ``simulate`` to the subcommands ``sub``."""
-    sim = sub.add_parser(
-        "simulate",
-        help="offline closed loop: a loop file against an in-process plant model",
-        epilog=help_epilog(),
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
-    sim.add_argument(
-        "config",
-        nargs="?",
-        type=Path,
-        help="loop file to try (with --scenario); without it the built-in demo runs",
-    )
-    sim.add_argument(
-        "--plant",
-        type=_plant_choice,
-        default=None,
-        metavar="PLANT",
-        help="plant model. With a loop file: quadtank or drone (default the scenario's), "
-        "identified (the loop file's [controller.prior] as the plant) or arx:MODEL.toml (an "
-        "ARX model file, e.g. a pessimistic one); without: drone, arx or all",
-    )
-    sim.add_argument(
-        "--scenario",
-        metavar="NAME",
-        help="a simulate scenario of the list below, or a scenario file (.toml)",
-    )
-    sim.add_argument("--report", type=Path, help="write a Markdown report and a PNG plot here")
-    sim.add_argument("--json", action="store_true", help="print one JSON object")
-
-
-def _plant_choice(text: str) -> str:
-    if text in ("quadtank", "drone", "arx", "all", "identified"):
-        return text
-    if text.startswith("arx:") and len(text) > 4:
-        return text
-    raise argparse.ArgumentTypeError(
-        f"{text!r}: expected quadtank, drone, arx, all, identified or arx:MODEL.toml"
-    )
 
 
 def _cmd_simulate_config(args: argparse.Namespace) -> int:

@@ -28,7 +28,7 @@ from typing import Any
 
 import zenoh
 
-from .zenoh_sink import TelemetryError, load_config_file
+from .zenoh_sink import TelemetryError, check_endpoint, clean_zenoh_error, load_config_file
 
 __all__ = ["RouterSettings", "ZenohRouter", "run_router"]
 
@@ -66,8 +66,7 @@ class RouterSettings:
             if isinstance(value, str):
                 raise ValueError(f"{what} must be a sequence of endpoints, not {value!r}")
             for ep in value:
-                if not isinstance(ep, str) or "/" not in ep:
-                    raise ValueError(f"invalid {what} endpoint {ep!r}: e.g. 'tcp/0.0.0.0:7447'")
+                check_endpoint(ep, what)
             object.__setattr__(self, what, tuple(value))
         if self.listen is None and self.config_file is None:
             raise ValueError("a router needs listen endpoints (or a config_file with some)")
@@ -112,7 +111,7 @@ class ZenohRouter:
             self._session: Any = zenoh.open(config)
         except zenoh.ZError as exc:
             raise TelemetryError(
-                f"cannot open the zenoh router ({settings.describe()}): {exc}"
+                f"cannot open the zenoh router ({settings.describe()}): {clean_zenoh_error(exc)}"
             ) from exc
         self.zid = str(self._session.zid())
         logger.info("zenoh router %s up (%s)", self.zid, settings.describe())

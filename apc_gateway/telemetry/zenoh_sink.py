@@ -119,9 +119,12 @@ __all__ = [
     "RecordCallback",
     "SinkStats",
     "TelemetryError",
+    "ZenohConfigError",
     "ZenohListener",
     "ZenohSettings",
     "ZenohSink",
+    "check_endpoint",
+    "clean_zenoh_error",
     "load_config_file",
     "open_session",
 ]
@@ -299,28 +302,75 @@ def _endpoints(value: Any, what: str) -> tuple[str, ...]:
         raise ValueError(f"{what} must be a sequence of endpoints, not one string {value!r}")
     out = tuple(value)
     for ep in out:
-        if not isinstance(ep, str) or _ENDPOINT_RE.fullmatch(ep) is None:
-            raise ValueError(
-                f"invalid zenoh {what} endpoint {ep!r}: expected <protocol>/<address>, "
-                "e.g. 'tcp/127.0.0.1:7447'"
-            )
+        check_endpoint(ep, what)
     return out
 
 
+_PORTED = ("tcp", "udp", "tls", "quic", "ws")
+
+
+def check_endpoint(ep: Any, what: str) -> str:
+    """Check one Zenoh endpoint ``<protocol>/<address>`` before Zenoh sees it.
+
+    For ``tcp``, ``udp``, ``tls``, ``quic`` and ``ws`` the address must end in a port
+    ``0..65535``.
+
+    Parameters
+    ----------
+    ep : Any
+        The endpoint.
+    what : str
+        ``"listen"`` or ``"connect"`` (for the message).
+
+    Returns
+    -------
+    str
+        `ep`, unchanged.
+
+    Raises
+    ------
+    ValueError
+        One line naming the endpoint and what is wrong with it.
+    """
+    if not isinstance(ep, str) or _ENDPOINT_RE.fullmatch(ep) is None:
+        raise ValueError(
+            f"invalid zenoh {what} endpoint {ep!r}: expected <protocol>/<address>, "
+            "e.g. 'tcp/127.0.0.1:7447'"
+        )
+    protocol, _, address = ep.partition("/")
+    if protocol in _PORTED:
+        host, sep, port = re.split(r"[?#]", address, maxsplit=1)[0].rpartition(":")
+        if not sep or not host or not port.isdigit() or int(port) > 65535:
+            raise ValueError(
+                f"invalid zenoh {what} endpoint {ep!r}: {protocol} needs HOST:PORT with a port "
+                "in 0..65535, e.g. 'tcp/127.0.0.1:7447'"
+            )
+    return ep
+
+
 def _clean(exc: BaseException) -> str:
-    """A zenoh error message without the Rust source locations."""
-    return _RUST_LOCATION_RE.sub("", str(exc)).strip()
+    """A zenoh error message without the Rust source locations, on one line."""
+    return " ".join(_RUST_LOCATION_RE.sub("", str(exc)).split())
+
+
+def clean_zenoh_error(exc: BaseException) -> str:
+    """A zenoh error message for a user: no Rust source locations, one line."""
+    return _clean(exc)
+
+
+class ZenohConfigError(TelemetryError):
+    """A Zenoh config file is missing or invalid (a user mistake: exit 2)."""
 
 
 def _load_config_file(path: str) -> zenoh.Config:
     """Load a Zenoh config file, resolving its relative paths against its directory."""
     file = Path(path).expanduser()
     if not file.is_file():
-        raise TelemetryError(f"zenoh config file {str(file)!r} not found")
+        raise ZenohConfigError(f"zenoh config file {str(file)!r} not found")
     try:
         config = zenoh.Config.from_file(str(file))
     except (zenoh.ZError, ValueError, OSError) as exc:
-        raise TelemetryError(f"invalid zenoh config file {str(file)!r}: {_clean(exc)}") from exc
+        raise ZenohConfigError(f"invalid zenoh config file {str(file)!r}: {_clean(exc)}") from exc
     base = file.resolve().parent
     for key in _CONFIG_PATH_KEYS:
         value = json.loads(config.get_json(key))

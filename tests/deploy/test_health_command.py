@@ -50,7 +50,7 @@ def test_default_max_age_is_10_s(tmp_path):
 
 def test_bad_arguments_exit_2(tmp_path, capsys):
     assert main(["health", "--file", str(tmp_path / "x"), "--max-age", "0"]) == 2
-    assert "argument --max-age: must be > 0, got 0" in capsys.readouterr().err
+    assert "argument --max-age: must be a finite number > 0, got 0" in capsys.readouterr().err
     assert main(["health"]) == 2
     assert "--file" in capsys.readouterr().err
 

@@ -209,7 +209,7 @@ def test_router_refuses_bad_endpoints_and_a_taken_port(capsys: pytest.CaptureFix
     from apc_gateway.telemetry.zenoh_sink import TelemetryError
 
     assert main(["router", "--listen", "nowhere"]) == 2
-    assert "invalid listen endpoint 'nowhere'" in capsys.readouterr().err
+    assert "invalid zenoh listen endpoint 'nowhere'" in capsys.readouterr().err
     with pytest.raises(ValueError, match="not 'tcp/x:1'"):
         RouterSettings(listen="tcp/x:1")  # type: ignore[arg-type]
     port = free_port()

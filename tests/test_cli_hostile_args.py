@@ -1,0 +1,86 @@
+"""Hostile command-line arguments: one line naming the argument, exit 2, no traceback.
+
+Nothing here connects anywhere: every argument is refused before a session opens.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from apc_gateway.cli import main
+
+
+def _run(capsys: pytest.CaptureFixture[str], *argv: str) -> str:
+    code = main(list(argv))
+    out, err = capsys.readouterr()
+    assert code == 2, (out, err)
+    assert out == "" and err.endswith("\n") and err.count("\n") == 1, err
+    return err.rstrip("\n")
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (
+            ["router", "--listen", "tcp/127.0.0.1:99999"],
+            "apc-gateway router: invalid zenoh listen endpoint 'tcp/127.0.0.1:99999': tcp needs "
+            "HOST:PORT with a port in 0..65535, e.g. 'tcp/127.0.0.1:7447'",
+        ),
+        (
+            ["router", "--listen", "tcp/127.0.0.1:0", "--connect", "udp/"],
+            "apc-gateway router: invalid zenoh connect endpoint 'udp/': expected "
+            "<protocol>/<address>, e.g. 'tcp/127.0.0.1:7447'",
+        ),
+        (
+            ["router", "--listen", "tcp/host"],
+            "apc-gateway router: invalid zenoh listen endpoint 'tcp/host': tcp needs HOST:PORT "
+            "with a port in 0..65535, e.g. 'tcp/127.0.0.1:7447'",
+        ),
+        (
+            ["tail", "--connect", "tcp/127.0.0.1:x"],
+            "apc-gateway tail: --connect: invalid zenoh connect endpoint 'tcp/127.0.0.1:x': tcp "
+            "needs HOST:PORT with a port in 0..65535, e.g. 'tcp/127.0.0.1:7447'",
+        ),
+        (
+            ["health", "--file", "/tmp/x", "--max-age", "1e999"],
+            "apc-gateway health: argument --max-age: must be a finite number > 0, got 1e999",
+        ),
+        (
+            ["run", "--speed", "inf", "x.toml"],
+            "apc-gateway run: argument --speed: must be a finite number > 0, got inf",
+        ),
+    ],
+)
+def test_bad_endpoints_and_numbers(capsys, argv, message):
+    assert _run(capsys, *argv) == message
+
+
+def test_router_config_file_mistakes_exit_2(capsys, tmp_path: Path):
+    listen = ["router", "--listen", "tcp/127.0.0.1:0", "--config"]
+    missing = tmp_path / "none.json5"
+    assert _run(capsys, *listen, str(missing)) == (
+        f"apc-gateway router: --config: zenoh config file {str(missing)!r} not found"
+    )
+    assert _run(capsys, *listen, str(tmp_path)) == (
+        f"apc-gateway router: --config: zenoh config file {str(tmp_path)!r} not found"
+    )
+    broken = tmp_path / "broken.json5"
+    broken.write_text("{ listen: { endpoints: [\n", encoding="utf-8")
+    err = _run(capsys, *listen, str(broken))  # one line, though json5's message has several
+    assert err.startswith(
+        f"apc-gateway router: --config: invalid zenoh config file {str(broken)!r}: "
+    )
+    binary = tmp_path / "binary.json5"
+    binary.write_bytes(b"\xff\xfe\x00")
+    err = _run(capsys, *listen, str(binary))
+    assert err.startswith(
+        f"apc-gateway router: --config: invalid zenoh config file {str(binary)!r}: "
+    )
+
+
+def test_record_out_that_is_a_directory(capsys, tmp_path: Path):
+    assert _run(capsys, "record", "lab/t", "--out", str(tmp_path)) == (
+        f"apc-gateway record: --out {str(tmp_path)!r}: {tmp_path} is a directory, not a file"
+    )
