@@ -146,8 +146,12 @@ def write_datafile(path: str | Path | TextIO, data: DataFile) -> None:
     if isinstance(path, str | Path):
         target = Path(path)
         tmp = target.with_name(target.name + ".tmp")
-        tmp.write_text(buf.getvalue(), encoding="utf-8")
-        tmp.replace(target)
+        try:
+            tmp.write_text(buf.getvalue(), encoding="utf-8")
+            tmp.replace(target)
+        except OSError:
+            tmp.unlink(missing_ok=True)  # e.g. the target is a directory: no .tmp left behind
+            raise
     else:
         path.write(buf.getvalue())
 

@@ -84,3 +84,55 @@ def test_record_out_that_is_a_directory(capsys, tmp_path: Path):
     assert _run(capsys, "record", "lab/t", "--out", str(tmp_path)) == (
         f"apc-gateway record: --out {str(tmp_path)!r}: {tmp_path} is a directory, not a file"
     )
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (
+            ["bench", "fleet", "--loss-pct", "150"],
+            "apc-gateway bench fleet: argument --loss-pct: must be a number in 0..100 %, got 150",
+        ),
+        (
+            ["bench", "fleet", "--loss-pct", "nan"],
+            "apc-gateway bench fleet: argument --loss-pct: must be a number in 0..100 %, got nan",
+        ),
+        (
+            ["bench", "fleet", "--delay-ms", "-5"],
+            "apc-gateway bench fleet: argument --delay-ms: must be a number in 0..10000 ms, got -5",
+        ),
+        (
+            ["bench", "fleet", "--gateways", "91"],
+            "apc-gateway bench fleet: argument --gateways: must be in 1..90, got 91",
+        ),
+        (
+            ["bench", "gateway", "--baseline", "/nonexistent-checkout"],
+            "apc-gateway bench gateway: --baseline /nonexistent-checkout: not a checkout (no "
+            "apc_gateway directory in it)",
+        ),
+    ],
+)
+def test_bench_arguments(capsys, argv, message):
+    assert _run(capsys, *argv) == message  # nothing started: no namespace, no process
+
+
+@pytest.mark.parametrize("value", ["nan", "inf", "1e999"])
+def test_export_times_must_be_finite(capsys, tmp_path: Path, value):
+    db = tmp_path / "h.sqlite"
+    db.touch()
+    out = tmp_path / "e.csv"
+    argv = ["export", "lab/t", "--db", str(db), "--from", value, "--out", str(out)]
+    assert _run(capsys, *argv) == (
+        f"apc-gateway export: {value!r} is not a time (a finite number of unix seconds)"
+    )
+    assert not out.exists()
+
+
+def test_write_datafile_onto_a_directory_leaves_no_tmp(tmp_path: Path):
+    from apc_gateway.datafile import Column, DataFile, write_datafile
+
+    target = tmp_path / "out"
+    target.mkdir()
+    with pytest.raises(OSError):
+        write_datafile(target, DataFile([Column("time", "s")], [[1.0]]))
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -11,6 +12,39 @@ from typing import Any
 
 from apc_gateway.cli_args import Parser, non_negative_int, positive_float, positive_int
 from apc_gateway.scenarios import help_epilog, unknown_scenario_message
+
+
+def _whole_in(low: int, high: int) -> Any:
+    """An argparse type: a whole number in ``[low, high]``."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"must be a whole number, got {text!r}") from None
+        if not low <= value <= high:
+            raise argparse.ArgumentTypeError(f"must be in {low}..{high}, got {value}")
+        return value
+
+    return parse
+
+
+def _bounded(low: float, high: float, unit: str) -> Any:
+    """An argparse type: a finite number in ``[low, high]`` (``unit`` for the message)."""
+
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"must be a number, got {text!r}") from None
+        if not low <= value <= high:  # also NaN
+            raise argparse.ArgumentTypeError(
+                f"must be a number in {low:g}..{high:g} {unit}, got {text}"
+            )
+        return value
+
+    return parse
+
 
 __all__ = ["add_bench_parsers", "run_bench"]
 
@@ -86,17 +120,28 @@ def add_bench_parsers(sub: Any) -> None:
     fleet = bsub.add_parser(
         "fleet", help="G gateways of L loops behind one router, in network namespaces (root)"
     )
-    fleet.add_argument("--gateways", type=positive_int, default=10, help="gateway processes")
+    fleet.add_argument(
+        "--gateways",
+        type=_whole_in(1, 90),
+        default=10,
+        help="gateway processes (1..90: one /24 holds their and their PLCs' addresses)",
+    )
     fleet.add_argument("--loops", type=positive_int, default=10, help="loops per gateway")
     fleet.add_argument("--duration", type=positive_float, default=30.0, help="measured s")
     fleet.add_argument(
         "--outage", type=positive_float, default=3.0, help="s the router stays killed"
     )
     fleet.add_argument(
-        "--delay-ms", type=float, default=0.0, help="netem delay on the router's link, each way"
+        "--delay-ms",
+        type=_bounded(0.0, 10_000.0, "ms"),
+        default=0.0,
+        help="netem delay on the router's link, each way",
     )
     fleet.add_argument(
-        "--loss-pct", type=float, default=0.0, help="netem loss on the router's link, each way"
+        "--loss-pct",
+        type=_bounded(0.0, 100.0, "%"),
+        default=0.0,
+        help="netem loss on the router's link, each way",
     )
     fleet.add_argument("--layout", choices=("3req", "fc23"), default="fc23")
     fleet.add_argument("--json", action="store_true", help="print one JSON object")
@@ -194,6 +239,13 @@ def _gateway(args: argparse.Namespace) -> int:
     from apc_gateway.bench.gateway import run_gateway_bench
 
     counts = tuple(args.loops or (1, 10, 100))
+    if args.baseline is not None and not (args.baseline / "apc_gateway").is_dir():
+        print(
+            f"apc-gateway bench gateway: --baseline {args.baseline}: not a checkout (no "
+            "apc_gateway directory in it)",
+            file=sys.stderr,
+        )
+        return 2
     runs = run_gateway_bench(
         counts,
         args.duration,
@@ -252,6 +304,16 @@ def _fleet(args: argparse.Namespace) -> int:
     except KeyboardInterrupt:
         print("apc-gateway bench fleet: interrupted (namespaces removed)", file=sys.stderr)
         return 130
+    except RuntimeError as exc:  # a process of the fleet did not start
+        print(f"apc-gateway bench fleet: {exc}", file=sys.stderr)
+        return 1
+    except subprocess.CalledProcessError as exc:  # ip/tc refused (e.g. no netem module)
+        command = " ".join(str(a) for a in exc.cmd)
+        print(
+            f"apc-gateway bench fleet: {command!r} failed (exit {exc.returncode})",
+            file=sys.stderr,
+        )
+        return 1
     if "skipped" in result:
         print(f"apc-gateway bench fleet: skipped: {result['skipped']}", file=sys.stderr)
         if args.json:
