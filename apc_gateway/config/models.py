@@ -775,4 +775,7 @@ def _registers(cfg: LoopConfig) -> list[tuple[str, Register]]:
         out.append(("heartbeat.modbus", cfg.heartbeat.modbus))
     if cfg.ack and cfg.ack.modbus:
         out.append(("ack.modbus", cfg.ack.modbus))
+    time_modbus = getattr(cfg.plant, "time_modbus", None)
+    if time_modbus is not None:  # the plant clock must not share a register with a signal
+        out.append(("plant.time_modbus", time_modbus))
     return out
