@@ -37,6 +37,16 @@ def _finite(text: str) -> float:
     return value
 
 
+def _seed(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a whole number, got {text!r}") from None
+    if not 0 <= value < 2**32:
+        raise argparse.ArgumentTypeError(f"must be in 0..{2**32 - 1}, got {value}")
+    return value
+
+
 def add_commissioning_parsers(sub: Any) -> None:
     """Add ``steptest`` and ``identify`` to the subparsers of ``apc-gateway``."""
     st = sub.add_parser(
@@ -68,7 +78,7 @@ def add_commissioning_parsers(sub: Any) -> None:
         "--duration", type=_positive, metavar="S", help="test length, s (default: prbs 40 tau)"
     )
     st.add_argument("--signal", choices=("prbs", "steps"), default="prbs")
-    st.add_argument("--seed", type=int, default=1, help="PRBS seed (default 1)")
+    st.add_argument("--seed", type=_seed, default=1, help="PRBS seed (default 1)")
     st.add_argument(
         "--limit",
         action="append",
@@ -262,6 +272,9 @@ def run_steptest(args: argparse.Namespace) -> int:
             return 2
     if not args.out.parent.is_dir():
         print(f"{prog}: --out {args.out}: {args.out.parent} is not a directory", file=sys.stderr)
+        return 2
+    if args.out.is_dir():  # refused before the test moves anything on the plant
+        print(f"{prog}: --out {args.out}: is a directory, not a file", file=sys.stderr)
         return 2
     print(
         f"{prog}: {cfg.site}/{cfg.name}: {signal.describe()}; test limits "

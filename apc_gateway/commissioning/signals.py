@@ -22,10 +22,20 @@ from typing import Final, Literal
 import numpy as np
 from numpy.typing import ArrayLike
 
-__all__ = ["KINDS", "SignalDesignError", "TestSignal", "design_signal", "switch_periods"]
+__all__ = [
+    "KINDS",
+    "MAX_SAMPLES",
+    "SignalDesignError",
+    "TestSignal",
+    "design_signal",
+    "switch_periods",
+]
 
 KINDS: Final = ("prbs", "steps")
 """Signal kinds."""
+
+MAX_SAMPLES: Final = 1_000_000
+"""Most periods of one test (11.6 days at 1 s): a longer --tau or --duration is a typo."""
 
 
 class SignalDesignError(ValueError):
@@ -131,11 +141,21 @@ def design_signal(
             f"tau: {tau_s:g} s is shorter than the loop's period {period_s:g} s: the plant "
             "would settle within one sample (is the period right?)"
         )
+    if tau_s / period_s > MAX_SAMPLES:
+        raise SignalDesignError(
+            f"tau: {tau_s:g} s is over {MAX_SAMPLES} periods of {period_s:g} s: no step test "
+            "can be that long (is the unit seconds?)"
+        )
     s = amp.size
     if kind == "steps":
         hold = max(1, math.ceil(4.0 * tau_s / period_s))
         levels = (1.0, 0.0, -1.0, 0.0)
         need = hold * len(levels) * s
+        if need > MAX_SAMPLES:
+            raise SignalDesignError(
+                f"tau: the step sequence would take {need} periods of {period_s:g} s, over "
+                f"{MAX_SAMPLES}"
+            )
         n = need if duration_s is None else _samples(duration_s, period_s)
         if n < need:
             raise SignalDesignError(
@@ -174,4 +194,10 @@ def _samples(duration_s: float, period_s: float) -> int:
         raise SignalDesignError(
             f"duration: must be a finite number of seconds > 0, got {duration_s!r}"
         )
-    return max(1, round(duration_s / period_s))
+    periods = duration_s / period_s
+    if periods > MAX_SAMPLES:
+        raise SignalDesignError(
+            f"duration: {duration_s:g} s is {periods:.3g} periods of {period_s:g} s: a test "
+            f"holds at most {MAX_SAMPLES}"
+        )
+    return max(1, round(periods))
