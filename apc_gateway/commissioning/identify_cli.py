@@ -202,7 +202,7 @@ def identify_command(args: argparse.Namespace) -> int:
     ]
     try:
         block = format_prior(res.A, res.B, comment)
-        text = args.loop.read_text(encoding="utf-8")
+        text = args.loop.read_text(encoding="utf-8-sig")  # written back without a BOM
         new_text = updated_loop_text(text, res.A, res.B, n=res.n, m=res.m, comment=comment)
     except (LoopFileError, OSError) as exc:
         return _fail(f"{args.loop}: {exc}")

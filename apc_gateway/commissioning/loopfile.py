@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 import tomlkit
 from tomlkit.exceptions import TOMLKitError
+from tomlkit.items import InlineTable
 
 __all__ = ["LoopFileError", "format_prior", "updated_loop_text", "write_loop_text"]
 
@@ -115,7 +116,11 @@ def updated_loop_text(
         if value is not None and ctrl.get(key) != value:
             ctrl[key] = value
     prior = ctrl.get("prior")
-    if isinstance(prior, dict):
+    if isinstance(prior, InlineTable):  # prior = { A = ..., B = ... }: one line
+        prior["A"] = tomlkit.item(values["A"].unwrap())
+        prior["B"] = tomlkit.item(values["B"].unwrap())
+        out = tomlkit.dumps(doc)
+    elif isinstance(prior, dict):
         prior["A"] = values["A"]
         prior["B"] = values["B"]
         if comment:  # the comments above the table are the user's; say where A came from
@@ -123,7 +128,10 @@ def updated_loop_text(
         out = tomlkit.dumps(doc)
     else:
         out = _insert_block(tomlkit.dumps(doc), block)
-    check = tomllib.loads(out)["controller"]["prior"]
+    try:
+        check = tomllib.loads(out)["controller"]["prior"]
+    except (tomllib.TOMLDecodeError, KeyError, TypeError) as exc:
+        raise LoopFileError(f"the edited file would not read back: {exc}") from None
     for key, want in (("A", A), ("B", B)):
         got = np.asarray(check[key], dtype=float)
         if got.shape != np.shape(want) or not np.allclose(got, want, rtol=1e-5, atol=1e-12):

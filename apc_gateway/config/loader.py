@@ -337,7 +337,7 @@ def _read(p: Path) -> dict:
     if len(raw) > MAX_FILE_BYTES:
         raise ConfigError([f"{p}: larger than {MAX_FILE_BYTES >> 20} MiB: not a loop file"])
     try:
-        text = raw.decode("utf-8")
+        text = raw.decode("utf-8-sig")  # a BOM (Windows editors) is not part of the TOML
     except UnicodeDecodeError as exc:
         raise ConfigError([f"{p}: not UTF-8 text ({exc.reason} at byte {exc.start})"]) from None
     try:

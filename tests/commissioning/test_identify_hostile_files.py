@@ -130,3 +130,33 @@ def test_from_and_to_must_be_finite(good, capsys, option, value):
     assert _identify(capsys, data, loop, f"{option}={value}") == (
         f"apc-gateway identify: argument {option}: must be a finite number, got {value}"
     )
+
+
+_PRIOR = LOOP.read_text(encoding="utf-8").split("[controller.prior]\n", 1)[1].split("\n\n", 1)[0]
+
+
+def test_write_into_an_inline_prior_table(good, capsys):
+    """``prior = { A = ..., B = ... }`` in [controller]: written on one line, loadable."""
+    data, loop = good
+    text = loop.read_text(encoding="utf-8")
+    a_line, b_line = _PRIOR.splitlines()
+    text = text.replace(f"[controller.prior]\n{_PRIOR}\n", "")
+    text = text.replace("[controller]\n", f"[controller]\nprior = {{ {a_line}, {b_line} }}\n", 1)
+    loop.write_text(text, encoding="utf-8")
+    code = main(["identify", str(data), "--loop", str(loop), "--write"])
+    out, err = capsys.readouterr()
+    assert code == 0, err
+    assert f"{loop}: [controller.prior] written (n = 2, m = 2)" in out
+    assert main(["check", str(loop)]) == 0, capsys.readouterr().err
+    assert capsys.readouterr().out.startswith(f"{loop}: ok ")
+
+
+def test_a_loop_file_with_a_bom(good, capsys):
+    data, loop = good
+    loop.write_bytes(b"\xef\xbb\xbf" + loop.read_bytes())
+    assert main(["check", str(loop)]) == 0, capsys.readouterr().err
+    capsys.readouterr()
+    assert main(["identify", str(data), "--loop", str(loop), "--write"]) == 0
+    capsys.readouterr()
+    assert not loop.read_bytes().startswith(b"\xef\xbb\xbf")
+    assert main(["check", str(loop)]) == 0
