@@ -84,3 +84,17 @@ def test_simulate_without_a_loop_file_refuses_a_file_plant(capsys, plant):
         f"apc-gateway simulate: --plant {plant} needs a loop file (and --scenario): without "
         "one the plant is drone, arx or all\n"
     )
+
+
+def test_simulate_scenario_files_that_are_not_text(tmp_path, capsys):
+    binary = tmp_path / "binary.toml"
+    binary.write_bytes(b"\xff\xfe")
+    folder = tmp_path / "folder.toml"
+    folder.mkdir()
+    for path, message in (
+        (binary, "not UTF-8 text (invalid start byte at byte 0)"),
+        (folder, "is a directory, not a scenario file"),
+    ):
+        argv = ["simulate", str(LOOP), "--scenario", str(path), "--plant", f"arx:{MODEL}"]
+        assert gateway_main(argv) == 2
+        assert capsys.readouterr() == ("", f"{path}: {message}\n")
