@@ -35,6 +35,7 @@ from typing import Any, Final, TextIO
 
 __all__ = [
     "FORMAT_LINE",
+    "MAX_FILE_BYTES",
     "ROLES",
     "Column",
     "DataFile",
@@ -49,6 +50,9 @@ __all__ = [
 
 FORMAT_LINE: Final = "# apc-gateway data 1"
 """The first line of every data file."""
+
+MAX_FILE_BYTES: Final = 512 << 20
+"""Largest data file read (512 MiB: a month of a small loop at 1 s)."""
 
 ROLES: Final = ("y", "ysp", "u", "quality", "e")
 """Roles of signal columns (``<role>.<signal>``)."""
@@ -166,7 +170,13 @@ def read_datafile(path: str | Path) -> DataFile:
     """
     where = str(path)
     try:
-        text = Path(path).read_text(encoding="utf-8-sig")  # a BOM (Excel, Notepad) is fine
+        with Path(path).open("rb") as fh:
+            raw = fh.read(MAX_FILE_BYTES + 1)
+        if len(raw) > MAX_FILE_BYTES:
+            raise DataFileError(
+                f"{where}: larger than {MAX_FILE_BYTES >> 20} MiB: split the recording"
+            )
+        text = raw.decode("utf-8-sig").replace("\r\n", "\n")  # a BOM (Excel) is fine
     except (OSError, UnicodeDecodeError) as exc:
         raise DataFileError(f"{where}: cannot read: {exc}") from None
     lines = text.splitlines()

@@ -160,3 +160,15 @@ def test_a_loop_file_with_a_bom(good, capsys):
     capsys.readouterr()
     assert not loop.read_bytes().startswith(b"\xef\xbb\xbf")
     assert main(["check", str(loop)]) == 0
+
+
+def test_a_data_file_over_the_size_limit(good, capsys, monkeypatch):
+    import apc_gateway.datafile as datafile
+
+    data, loop = good
+    monkeypatch.setattr(datafile, "MAX_FILE_BYTES", 1 << 20)
+    with data.open("a", encoding="utf-8") as fh:
+        fh.write("#" * (1 << 20) + "\n")
+    assert _identify(capsys, data, loop) == (
+        f"apc-gateway identify: {data}: larger than 1 MiB: split the recording"
+    )
