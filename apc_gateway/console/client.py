@@ -18,6 +18,7 @@ from __future__ import annotations
 import asyncio
 import getpass
 import json
+import logging
 import queue
 import socket
 import threading
@@ -27,7 +28,12 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any, Final, Literal
 
-from apc_gateway.telemetry.records import validate_name
+from apc_gateway.telemetry.records import (
+    PayloadError,
+    decode_record,
+    event_problem,
+    validate_name,
+)
 from apc_gateway.telemetry.zenoh_sink import TelemetryError, ZenohSettings
 
 from .fabric import Fabric, StateReply, Subscription
@@ -41,6 +47,8 @@ __all__ = [
     "Target",
     "parse_target",
 ]
+
+_log = logging.getLogger(__name__)
 
 Outcome = Literal["applied", "not_applied", "rejected", "accepted", "not_delivered", "no_answer"]
 """What became of a command:
@@ -288,13 +296,15 @@ class Console:
 
         def deliver(stream: str, payload: bytes) -> None:
             try:
-                record = json.loads(payload)
-            except (UnicodeDecodeError, json.JSONDecodeError):
-                return
-            if not isinstance(record, dict):
+                record = decode_record(payload)
+            except PayloadError as exc:
+                _log.warning("%s sample skipped: %s", stream, exc)
                 return
             if stream == "events":
-                key = (str(record.get("site")), str(record.get("loop")), int(record.get("seq", -1)))
+                if event_problem(record) is not None:
+                    _log.warning("event skipped: %s", event_problem(record))
+                    return
+                key = (str(record.get("site")), str(record.get("loop")), int(record["seq"]))
                 if key in seen:
                     return
                 seen.add(key)
@@ -358,10 +368,11 @@ class Console:
 
         def on_event(_stream: str, _site: str, _loop: str, raw: bytes) -> None:
             try:
-                event = json.loads(raw)
-            except (UnicodeDecodeError, json.JSONDecodeError):
+                event = decode_record(raw)
+            except PayloadError:
                 return
-            if isinstance(event, dict) and (event.get("data") or {}).get("id") == rid:
+            data = event.get("data")
+            if isinstance(data, dict) and data.get("id") == rid:
                 answers.put(event)
 
         try:
