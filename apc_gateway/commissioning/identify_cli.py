@@ -100,6 +100,13 @@ def model_toml(res: Any, data: Any, cfg: Any, source: str) -> str:
                 f"the model's operating point {o.name} = {y0[i]:.6g} (its rest for the first "
                 f"inputs of the data) is outside the output's range [{lo:g}, {hi:g}]"
             )
+    n = res.A.shape[0]
+    companion = np.zeros((n * r, n * r))
+    companion[:r, :] = np.concatenate(list(res.A), axis=1)
+    companion[r:, :-r] = np.eye((n - 1) * r)
+    radius = float(np.max(np.abs(np.linalg.eigvals(companion))))
+    if not radius < 1.0:  # the emulator and the simulator refuse such a file
+        raise ValueError(f"the model is unstable (largest pole |z| = {radius:.6g}, must be < 1)")
     noise = float(np.mean(np.std(res.y_val - res.y_sim, axis=0)))
     block = format_prior(res.A, res.B).split("\n", 1)[1]
     outs = "\n".join(
@@ -112,7 +119,7 @@ def model_toml(res: Any, data: Any, cfg: Any, source: str) -> str:
         f"range = [{p.range[0]!r}, {p.range[1]!r}]\nu0 = {float(u0[j])!r}\n"
         for j, p in enumerate(cfg.inputs)
     )
-    return (
+    text = (
         f"# ARX model identified by apc-gateway identify from {source}\n"
         f"# y(k) - y0 = sum A_i (y(k-i) - y0) + sum B_i (u(k-i) - u0) + noise\n"
         "# noise_std: the spread of the validation's simulation error\n"
@@ -120,6 +127,7 @@ def model_toml(res: Any, data: Any, cfg: Any, source: str) -> str:
         f"{block}\n"
         f"{outs}\n{ins}"
     )
+    return text
 
 
 def _plot(path: Path, res: Any, data: Any, outputs: list[str], units: list[str]) -> str | None:
@@ -194,7 +202,7 @@ def identify_command(args: argparse.Namespace) -> int:
     ]
     try:
         block = format_prior(res.A, res.B, comment)
-        text = args.loop.read_text(encoding="utf-8")
+        text = args.loop.read_text(encoding="utf-8-sig")  # written back without a BOM
         new_text = updated_loop_text(text, res.A, res.B, n=res.n, m=res.m, comment=comment)
     except (LoopFileError, OSError) as exc:
         return _fail(f"{args.loop}: {exc}")
@@ -203,8 +211,8 @@ def identify_command(args: argparse.Namespace) -> int:
     if args.plot is not None:
         try:
             plot_note = _plot(args.plot, res, data, outputs, [o.unit for o in cfg.outputs])
-        except OSError as exc:
-            return _fail(f"--plot {args.plot}: {exc}")
+        except (OSError, ValueError) as exc:  # ValueError: a suffix matplotlib cannot write
+            return _fail(f"--plot {args.plot}: {exc}: nothing written")
     if args.model_out is not None:
         try:
             text = model_toml(res, data, cfg, args.data.name)
