@@ -171,7 +171,9 @@ class GatewayMetrics(Collector):
             ctrl = loop.controller
             now = {
                 "cycles": status.cycles,
-                "bad": status.cycles - status.good_cycles,
+                # counted when a cycle ends: cycles - good_cycles would count the cycle
+                # in progress and fall back afterwards (a counter must never go down)
+                "bad": status.bad_cycles,
                 "overruns": status.overruns,
                 "missed": status.missed,
                 "resets": ctrl.diagnostics.resets if ctrl is not None else 0,

@@ -63,6 +63,7 @@ class LoopStatus:
     mode: Mode = Mode.MONITOR
     cycles: int = 0
     good_cycles: int = 0
+    bad_cycles: int = 0  # completed cycles with bad data or a failed read (a counter)
     comm_ok: bool = False
     inputs_good: bool = False
     last_cycle_on_time: bool = True
@@ -336,6 +337,7 @@ class ControlLoop:
             self.faults.raise_("comm", f"communication lost: {exc}")
         if reading is None:
             self._on_comm_loss()
+            st.bad_cycles += 1
             self._publish(t0, None)
             return
         writes: dict[str, float] = {}
@@ -374,6 +376,8 @@ class ControlLoop:
             st.good_cycles += 1
             if not self.faults.active:
                 st.last_error = ""  # healthy again: the status line stops showing old news
+        else:
+            st.bad_cycles += 1
         self._publish(t0, reading)
         self.persistence.maybe_save(st.cycles)
 
