@@ -14,17 +14,9 @@ import time
 from pathlib import Path
 from typing import Any, TextIO
 
+from apc_gateway.cli_args import positive_float
+
 __all__ = ["add_commissioning_parsers", "run_identify", "run_steptest"]
-
-
-def _positive(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be a number, got {text!r}") from None
-    if not (math.isfinite(value) and value > 0):
-        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text}")
-    return value
 
 
 def _finite(text: str) -> float:
@@ -69,13 +61,13 @@ def add_commissioning_parsers(sub: Any) -> None:
     )
     st.add_argument(
         "--tau",
-        type=_positive,
+        type=positive_float,
         required=True,
         metavar="S",
         help="guess of the plant's dominant time constant, s (PRBS clock tau/3, steps held 4 tau)",
     )
     st.add_argument(
-        "--duration", type=_positive, metavar="S", help="test length, s (default: prbs 40 tau)"
+        "--duration", type=positive_float, metavar="S", help="test length, s (default: prbs 40 tau)"
     )
     st.add_argument("--signal", choices=("prbs", "steps"), default="prbs")
     st.add_argument("--seed", type=_seed, default=1, help="PRBS seed (default 1)")
@@ -90,13 +82,13 @@ def add_commissioning_parsers(sub: Any) -> None:
     st.add_argument("--out", type=Path, required=True, metavar="DATA.csv", help="the data file")
     st.add_argument(
         "--speed",
-        type=_positive,
+        type=positive_float,
         default=1.0,
         help="plant seconds per wall second (only against an emulator at --speed)",
     )
     st.add_argument(
         "--grant-timeout",
-        type=_positive,
+        type=positive_float,
         metavar="S",
         help="give up if TEST is not granted within S plant seconds (default: wait)",
     )
@@ -118,7 +110,7 @@ def add_commissioning_parsers(sub: Any) -> None:
     )
     idf.add_argument(
         "--validation",
-        type=_positive,
+        type=positive_float,
         default=0.3,
         metavar="SHARE",
         help="share of the data (at its end) held out for validation (default 0.3)",
