@@ -17,6 +17,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import Any, Final, cast
 
+import pymodbus
 from pymodbus.client.mixin import ModbusClientMixin
 from pymodbus.framer import FramerSocket
 from pymodbus.pdu import DecodePDU, ExceptionResponse, ModbusPDU
@@ -55,6 +56,12 @@ __all__ = [
     "write_coils_request",
     "write_registers_request",
 ]
+
+if not callable(getattr(ModbusPDU, "encode", None)):  # 3.16.3 renamed it x_encode
+    raise ImportError(
+        f"pymodbus {pymodbus.__version__} is not supported: apc-gateway is validated against "
+        "pymodbus 3.16.1 (pip install 'pymodbus==3.16.1')"
+    )
 
 _DATATYPE = ModbusClientMixin.DATATYPE
 DATATYPES: Final = {
