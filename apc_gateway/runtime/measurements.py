@@ -8,6 +8,8 @@ a-priori prediction, and keeps the latches and the error band between cycles.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from apc_gateway.config.models import LoopConfig
@@ -78,8 +80,11 @@ class Measurements:
             for o in config.outputs
         ]
         self._steps = prior_step_responses(config, _MOTION_SAMPLES)
-        # input increments, newest first: rows 0.._du_n-1 of a fixed buffer (N, s)
-        self._du = np.zeros((_MOTION_SAMPLES, len(config.inputs)))
+        # input increments in a doubled ring (2N, s): row p and p + N hold the same
+        # increment, so ring[head : head + N] is always the last N, newest first,
+        # without shifting the buffer every cycle
+        self._ring = np.zeros((2 * _MOTION_SAMPLES, len(config.inputs)))
+        self._head = 0
         self._du_n = 0
         self._u_prev: np.ndarray | None = None
         self.band = PredictionBand(
@@ -114,55 +119,73 @@ class Measurements:
             normal operation).
         """
         known = self._push_inputs(inputs)
+        names, validators = self.names, self.validators
+        samples = [reading.get(name) for name in names]
         # the motion rule is consulted only for a reading equal to its predecessor (a
-        # possible stuck sensor): the prediction is computed only then
-        repeat = any(
-            v.repeats(reading.get(name).value)
-            for name, v in zip(self.names, self.validators, strict=True)
-        )
-        motion = self._motion() if known and repeat else None
+        # possible stuck sensor), and only as far back as the longest such run
+        runs = [v.run_after(c.value) for v, c in zip(validators, samples, strict=True)]
+        longest = max(runs)
+        motion = self._motion(longest) if known and longest > 0 else None
         out = [
-            v.validate(reading.get(name), t, None if motion is None else motion[:, i])
-            for i, (name, v) in enumerate(zip(self.names, self.validators, strict=True))
+            v.validate(c, t, None if motion is None else motion[:, i])
+            for i, (v, c) in enumerate(zip(validators, samples, strict=True))
         ]
         if prediction is None:  # no model (start, lost link): the rate envelope alone
             return out
-        plausible = np.array([c.quality is Quality.GOOD for c in out])
-        y = np.array([c.value for c in out])
-        error = y - prediction
-        suspect = self.band.suspect(error, horizon) & plausible
-        if suspect.any():
+        plausible = [c.quality is Quality.GOOD for c in out]
+        predicted = prediction.tolist()
+        error = [c.value - p for c, p in zip(out, predicted, strict=True)]
+        hor = np.asarray(horizon).tolist()
+        suspect = [
+            s and ok for s, ok in zip(self.band.suspects(error, hor), plausible, strict=True)
+        ]
+        if any(suspect):
             tol = self.band.tolerance(horizon)
-            for i in np.flatnonzero(suspect):
-                out[i] = self.validators[i].reject(
-                    f"{self.names[i]}: {y[i]:g} disagrees with the model's prediction "
-                    f"{prediction[i]:g} by {abs(error[i]):.4g} (band {tol[i]:.4g}): "
+            for i, bad in enumerate(suspect):
+                if not bad:
+                    continue
+                out[i] = validators[i].reject(
+                    f"{names[i]}: {out[i].value:g} disagrees with the model's prediction "
+                    f"{predicted[i]:g} by {abs(error[i]):.4g} (band {tol[i]:.4g}): "
                     "suspect measurement"
                 )
-        fresh = np.array([not c.detail.startswith("released") for c in out])
-        self.band.update(error, plausible & ~suspect & fresh & (np.asarray(horizon) <= 1))
+        self.band.take(
+            error,
+            [
+                ok and not bad and h <= 1 and not c.detail.startswith("released")
+                for ok, bad, h, c in zip(plausible, suspect, hor, out, strict=True)
+            ],
+        )
         return out
 
     def _push_inputs(self, inputs: np.ndarray | None) -> bool:
         """Record this cycle's input increment; False when the inputs are unknown."""
-        if inputs is None or not np.isfinite(inputs).all():
+        if inputs is None or not all(map(math.isfinite, inputs.tolist())):
             self._u_prev = None
             return False
-        du = self._du
-        du[1:] = du[:-1]  # numpy copies overlapping slices correctly
+        n = _MOTION_SAMPLES
+        head = self._head = (self._head - 1) % n
+        ring = self._ring
         if self._u_prev is None:
-            du[0] = 0.0
+            ring[head] = 0.0
         else:
-            np.subtract(inputs, self._u_prev, out=du[0])
+            np.subtract(inputs, self._u_prev, out=ring[head])
+        ring[head + n] = ring[head]
         self._u_prev = np.array(inputs, dtype=float)
-        self._du_n = min(self._du_n + 1, len(du))
+        self._du_n = min(self._du_n + 1, n)
         return True
 
-    def _motion(self) -> np.ndarray:
-        """Predicted output motion over the last 1..N samples, shape ``(N, r)`` (abs)."""
-        n = self._du_n
+    def _motion(self, rows: int) -> np.ndarray:
+        """Predicted output motion over the last 1..k samples, shape ``(k, r)`` (abs).
+
+        ``k = min(rows, samples recorded)``: a validator whose run of identical readings
+        is ``c`` long looks at row ``c - 1`` only (:meth:`~.validation.SignalValidator.
+        run_after`), so the rows beyond the longest run are not computed.
+        """
+        n = min(self._du_n, rows)
         # the m-th entry: sum over the last m increments of S[j] @ du[j]
-        contrib = np.matmul(self._steps[:n], self._du[:n, :, None])[:, :, 0]
+        du = self._ring[self._head : self._head + n]
+        contrib = np.matmul(self._steps[:n], du[:, :, None])[:, :, 0]
         return np.abs(np.cumsum(contrib, 0))
 
     def acknowledge(self, output: str | None = None) -> list[str]:

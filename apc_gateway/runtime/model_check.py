@@ -19,6 +19,8 @@ with ``scale_i`` a winsorised exponentially weighted RMS of the accepted one-ste
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numpy.typing import ArrayLike
 
@@ -51,37 +53,61 @@ class PredictionBand:
         alpha: float = 0.02,
         clip: float = 3.0,
     ) -> None:
-        self.floors = np.asarray(floors, dtype=float)
-        self.sigmas = np.asarray(sigmas, dtype=float)
-        self.enabled = np.asarray(enabled, dtype=bool)
+        # plain floats: r is a handful of outputs, judged every cycle (numpy's per-call
+        # overhead on 2-vectors was most of the model check's cost)
+        self.floors: list[float] = np.asarray(floors, dtype=float).tolist()
+        self.sigmas: list[float] = np.asarray(sigmas, dtype=float).tolist()
+        self.enabled: list[bool] = np.asarray(enabled, dtype=bool).tolist()
         self.alpha = float(alpha)
         self.clip = float(clip)
-        self._ms = np.zeros_like(self.floors)  # running mean square of the errors
+        self._ms = [0.0] * len(self.floors)  # running mean square of the errors
+        self._min_ms = [(1e-3 * f) ** 2 for f in self.floors]
         self._count = 0
 
     @property
     def scale(self) -> np.ndarray:
         """Running RMS of the accepted one-step errors, shape ``(r,)`` (output units)."""
-        return np.sqrt(self._ms)
+        return np.sqrt(np.array(self._ms))
 
     def tolerance(self, horizon: ArrayLike) -> np.ndarray:
         """Largest plausible error after ``horizon`` samples without a measurement, ``(r,)``."""
-        h = np.maximum(np.asarray(horizon, dtype=float), 1.0)
-        return self.sigmas * self.scale * np.sqrt(h) + self.floors
+        return np.array(self._tolerances(np.asarray(horizon, dtype=float).tolist()))
+
+    def _tolerances(self, horizon: list[float]) -> list[float]:
+        return [
+            sg * math.sqrt(ms) * math.sqrt(max(h, 1.0)) + fl
+            for sg, ms, h, fl in zip(self.sigmas, self._ms, horizon, self.floors, strict=True)
+        ]
 
     def suspect(self, error: ArrayLike, horizon: ArrayLike) -> np.ndarray:
         """Outputs whose prediction error is outside the band, boolean ``(r,)``."""
-        e = np.abs(np.asarray(error, dtype=float))
-        return self.enabled & ~(e <= self.tolerance(horizon))
+        e = np.asarray(error, dtype=float).tolist()
+        return np.array(self.suspects(e, np.asarray(horizon, dtype=float).tolist()), dtype=bool)
+
+    def suspects(self, error: list[float], horizon: list[float]) -> list[bool]:
+        """:meth:`suspect` on plain lists (the per-cycle path), length ``r``."""
+        return [
+            on and not abs(e) <= tol
+            for on, e, tol in zip(self.enabled, error, self._tolerances(horizon), strict=True)
+        ]
 
     def update(self, error: ArrayLike, mask: ArrayLike) -> None:
         """Take the accepted one-step errors of the outputs in ``mask`` into the scale."""
-        e2 = np.square(np.asarray(error, dtype=float))
-        m = np.asarray(mask, dtype=bool) & np.isfinite(e2)
-        if not m.any():
+        self.take(np.asarray(error, dtype=float).tolist(), np.asarray(mask, dtype=bool).tolist())
+
+    def take(self, error: list[float], mask: list[bool]) -> None:
+        """:meth:`update` on plain lists (the per-cycle path)."""
+        use = [m and math.isfinite(e) for e, m in zip(error, mask, strict=True)]
+        if not any(use):
             return
         self._count += 1
         a = max(self.alpha, 1.0 / self._count)  # a plain mean for the first samples
-        if self._count > 1:  # the floor keeps a zero scale (a noise-free plant) able to grow
-            e2 = np.minimum(e2, self.clip**2 * np.maximum(self._ms, (1e-3 * self.floors) ** 2))
-        self._ms[m] = (1 - a) * self._ms[m] + a * e2[m]
+        cap = self.clip**2
+        ms = self._ms
+        for i, e in enumerate(error):
+            if not use[i]:
+                continue
+            e2 = e * e
+            if self._count > 1:  # the floor keeps a zero scale (a noise-free plant) able to grow
+                e2 = min(e2, cap * max(ms[i], self._min_ms[i]))
+            ms[i] = (1 - a) * ms[i] + a * e2

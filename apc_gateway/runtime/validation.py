@@ -186,6 +186,13 @@ class SignalValidator:
         """Whether ``value`` equals the reading before it (the frozen check's run goes on)."""
         return value == self._run_value
 
+    def run_after(self, value: float) -> int:
+        """Length of the identical run if ``value`` continues it (0: it does not).
+
+        The row of the motion array :meth:`validate` reads for ``value`` is this minus one.
+        """
+        return self._run_count + 1 if value == self._run_value else 0
+
     def _frozen(self, v: float, t: float, motion: np.ndarray | None) -> str | None:
         c = self.check
         if v != self._run_value:
