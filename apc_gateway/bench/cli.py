@@ -99,7 +99,15 @@ def add_bench_parsers(sub: Any) -> None:
         help="loop count of a run (repeatable; default 1, 10 and 100)",
     )
     gw.add_argument("--duration", type=positive_float, default=10.0, help="measured s per block")
-    gw.add_argument("--warmup", type=positive_float, default=3.0, help="settling s per block")
+    gw.add_argument(
+        "--warmup",
+        type=positive_float,
+        default=8.0,
+        help=(
+            "settling s per block (8: past the controller noise estimator's first block, "
+            "64 cycles = 6.4 s at the 100 ms period, which costs more per cycle)"
+        ),
+    )
     gw.add_argument(
         "--blocks", type=positive_int, default=3, help="interleaved gateway/floor blocks"
     )

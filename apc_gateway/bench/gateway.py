@@ -302,7 +302,7 @@ def run_gateway_bench(
     telemetry: bool = True,
     *,
     layout: str = "3req",
-    warmup_s: float = 3.0,
+    warmup_s: float = 8.0,
     blocks: int = 3,
     baseline: Path | None = None,
 ) -> list[GatewayRun]:

@@ -72,6 +72,12 @@ async def _run(job: dict[str, Any]) -> dict[str, Any]:
             loops_out=loops,
         )
     )
+    # the settling time counts from the first cycle of every loop (start-up, imports and
+    # connects take seconds on a loaded host and would eat into it)
+    while len(loops) < len(specs) or any(lp.status.cycles == 0 for lp in loops):
+        if task.done():
+            break
+        await asyncio.sleep(0.05)
     await asyncio.sleep(float(job["warmup"]))
     missed0 = sum(lp.status.missed for lp in loops)
     requests0 = sum(lp.adapter.stats.requests for lp in loops)

@@ -2,12 +2,17 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numpy.typing import ArrayLike
+from scipy.linalg import blas
 
 from .errors import DimensionError, MeasurementError, ParameterError
 
 __all__ = ["as_finite_vector", "as_matrix_stack", "broadcast_vector", "positive_int"]
+
+_ddot = blas.ddot
 
 
 def as_finite_vector(value: ArrayLike, size: int, name: str) -> np.ndarray:
@@ -20,7 +25,14 @@ def as_finite_vector(value: ArrayLike, size: int, name: str) -> np.ndarray:
     MeasurementError
         If an element is NaN or infinite (the message names the first bad index).
     """
-    arr = np.array(value, dtype=float, copy=True)
+    if type(value) is np.ndarray and value.dtype == np.float64 and value.shape == (size,):
+        arr = value.copy()
+        # one BLAS dot is finite only if every element is (NaN/inf always propagate); a
+        # huge finite vector can overflow it, and then gets the element-wise check below
+        if math.isfinite(_ddot(arr, arr)):
+            return arr
+    else:
+        arr = np.array(value, dtype=float, copy=True)
     if arr.ndim == 0 and size == 1:
         arr = arr.reshape(1)
     if arr.shape != (size,):

@@ -58,15 +58,6 @@ _ddot, _dgemv = blas.ddot, blas.dgemv
 OffsetMode = Literal["none", "bias", "delta"]
 
 
-def _vector(value: ArrayLike, size: int, name: str) -> np.ndarray:
-    """Fast path of :func:`as_finite_vector` for float arrays of the right shape."""
-    if type(value) is np.ndarray and value.shape == (size,) and value.dtype == np.float64:
-        arr = value.copy()
-        if math.isfinite(_ddot(arr, arr)):
-            return arr
-    return as_finite_vector(value, size, name)
-
-
 class MimoApc(ControllerStateMixin, LawLimitsMixin):
     """MIMO adaptive predictive controller.
 
@@ -369,8 +360,8 @@ class MimoApc(ControllerStateMixin, LawLimitsMixin):
         DimensionError
             If a shape is wrong; nothing is changed.
         """
-        yk = _vector(y, self.r, "y")
-        clamp = self.operating_limits.clamp(_vector(ysp, self.r, "ysp"))
+        yk = as_finite_vector(y, self.r, "y")
+        clamp = self.operating_limits.clamp(as_finite_vector(ysp, self.r, "ysp"))
         spk = clamp.values
         self._observe(yk, adapt)
         self._clamp = clamp
@@ -439,8 +430,8 @@ class MimoApc(ControllerStateMixin, LawLimitsMixin):
         MeasurementError, DimensionError
             As :meth:`step`; nothing is changed.
         """
-        yk = _vector(y, self.r, "y")
-        uk = _vector(u_applied, self.s, "u_applied")
+        yk = as_finite_vector(y, self.r, "y")
+        uk = as_finite_vector(u_applied, self.s, "u_applied")
         self._bumpless_total = 0  # a transfer only starts with the first automatic sample
         self._observe(yk, adapt)
         dsp = self._driver_sp

@@ -42,9 +42,9 @@ import numpy as np
 
 from ._checks import broadcast_vector, positive_int
 from .mrls import AdaptationSettings
-from .noise import NoiseEstimator, prediction_error_std
+from .noise import NoiseEstimator, prediction_error_gain
 
-__all__ = ["AdaptationGate", "GateDecision", "averaged_error_std"]
+__all__ = ["AdaptationGate", "GateDecision", "averaged_error_gain", "averaged_error_std"]
 
 
 def averaged_error_std(A: np.ndarray, noise_std: np.ndarray, window: int) -> np.ndarray:
@@ -67,6 +67,16 @@ def averaged_error_std(A: np.ndarray, noise_std: np.ndarray, window: int) -> np.
         ``m - window < l <= m``; its variance ``sum_m sum_j D_m[i, j]^2 sigma_j^2 /
         window^2``.
     """
+    var = averaged_error_gain(A, window) @ (np.asarray(noise_std, dtype=float) ** 2)
+    return np.sqrt(var) / window
+
+
+def averaged_error_gain(A: np.ndarray, window: int) -> np.ndarray:
+    """``sum_m D_m * D_m`` of :func:`averaged_error_std` (elementwise), shape ``(r, r)``.
+
+    ``window**2`` times the variance of the averaged error is this matrix times the noise
+    variances; it depends on the model only.
+    """
     n, r = A.shape[0], A.shape[1]
     C = np.concatenate([np.eye(r)[None], -A], axis=0)  # C_0 .. C_n
     csum = np.concatenate([np.zeros((1, r, r)), np.cumsum(C, axis=0)], axis=0)
@@ -74,8 +84,7 @@ def averaged_error_std(A: np.ndarray, noise_std: np.ndarray, window: int) -> np.
     hi = np.minimum(m, n) + 1
     lo = np.clip(m - window + 1, 0, n + 1)
     D = csum[hi] - csum[lo]
-    var = np.einsum("mij,j->i", D * D, np.asarray(noise_std, dtype=float) ** 2)
-    return np.sqrt(var) / window
+    return np.einsum("mij->ij", D * D)
 
 
 @dataclass(frozen=True)
@@ -131,6 +140,9 @@ class AdaptationGate:
         self._filled = 0
         self._next = 0
         self._key: tuple[int, int] | None = None
+        self._gain_key: int | None = None
+        self._gain_one = np.zeros((self.r, self.r))
+        self._gain_mean = np.zeros((self.r, self.r))
         self._sigma_one = np.zeros(self.r)
         self._sigma_mean = np.zeros(self.r)
         self.error_mean = np.zeros(self.r)
@@ -182,8 +194,13 @@ class AdaptationGate:
         key = (model_version, self.noise.version)
         if model_version < 0 or key != self._key:
             self._key = key
-            self._sigma_one = prediction_error_std(A, sd)
-            self._sigma_mean = averaged_error_std(A, sd, self.window)
+            if model_version < 0 or model_version != self._gain_key:
+                self._gain_key = model_version
+                self._gain_one = prediction_error_gain(A)
+                self._gain_mean = averaged_error_gain(A, self.window)
+            var = sd * sd
+            self._sigma_one = np.sqrt(self._gain_one @ var)
+            self._sigma_mean = np.sqrt(self._gain_mean @ var) / self.window
         thr = None
         if self._reset_base is not None:
             thr = self._reset_base

@@ -27,6 +27,7 @@ the quantity the dead zone of the estimator is expressed in.
 from __future__ import annotations
 
 import math
+from bisect import insort
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -34,7 +35,7 @@ from numpy.typing import ArrayLike
 from ._checks import positive_int
 from .errors import ParameterError
 
-__all__ = ["NoiseEstimator", "prediction_error_std"]
+__all__ = ["NoiseEstimator", "prediction_error_gain", "prediction_error_std"]
 
 _MAD_TO_STD = 1.0 / 0.6744897501960817  # 1 / Phi^-1(3/4)
 _SQRT6 = math.sqrt(6.0)
@@ -87,7 +88,9 @@ class NoiseEstimator:
         self.min_samples = positive_int(min_samples, "min_samples", minimum=3)
         if self.min_samples > self.block:
             raise ParameterError("min_samples must not exceed the block")
-        self._buf = np.zeros((self.block, self.r))
+        # the block's pseudo-residuals of each output, kept sorted (bisect): the median
+        # of the block so far is then two list lookups instead of np.median every sample
+        self._sorted: list[list[float]] = [[] for _ in range(self.r)]
         self._fill = 0
         self._scales = np.zeros((0, self.r))
         self._count = 0
@@ -110,7 +113,7 @@ class NoiseEstimator:
     def reset(self) -> None:
         """Forget every sample (after a sensor replacement)."""
         self._count = 0
-        self._fill = 0
+        self._clear_block()
         self._seen = 0
         self._scales = np.zeros((0, self.r))
         self.std = np.zeros(self.r)
@@ -124,23 +127,36 @@ class NoiseEstimator:
         """Add the measurement ``y(k)``, shape ``(r,)``."""
         h = self._hist
         if self._seen >= 2:
-            self._buf[self._fill] = np.abs(y - 2.0 * h[0] + h[1])
+            for col, d in zip(self._sorted, np.abs(y - 2.0 * h[0] + h[1]).tolist(), strict=True):
+                insort(col, d)
             self._fill += 1
             self._count += 1
             if self._fill == self.block:
-                scale = np.median(self._buf, axis=0) * (_MAD_TO_STD / _SQRT6)
+                scale = np.array(self._medians()) * (_MAD_TO_STD / _SQRT6)
                 self._scales = np.vstack([self._scales, scale])[-self.blocks :]
-                self._fill = 0
+                self._clear_block()
                 n = self._scales.shape[0]
                 self.std = self._scales.min(axis=0) * _MIN_BIAS[n - 1]
                 self.version += 1
             elif not self._scales.shape[0] and self._fill >= self.min_samples:
-                part = self._buf[: self._fill]
-                self.std = np.median(part, axis=0) * (_MAD_TO_STD / _SQRT6)
+                self.std = np.array(self._medians()) * (_MAD_TO_STD / _SQRT6)
                 self.version += 1
         h[1] = h[0]
         h[0] = y
         self._seen += 1
+
+    def _medians(self) -> list[float]:
+        """Median of each output's pseudo-residuals of the block so far (as np.median)."""
+        n = self._fill
+        half = n // 2
+        if n % 2:
+            return [col[half] for col in self._sorted]
+        return [(col[half - 1] + col[half]) / 2.0 for col in self._sorted]
+
+    def _clear_block(self) -> None:
+        self._fill = 0
+        for col in self._sorted:
+            col.clear()
 
     def state(self) -> dict[str, object]:
         """Return the estimator's state (copies) for persistence."""
@@ -158,7 +174,7 @@ class NoiseEstimator:
         self._count = int(state["count"])  # type: ignore[call-overload]
         self.std = std
         self.version += 1
-        self._fill = 0
+        self._clear_block()
         self._seen = 0
 
 
@@ -178,4 +194,14 @@ def prediction_error_std(A: np.ndarray, noise_std: ArrayLike) -> np.ndarray:
         ``sqrt(sigma_i^2 + sum_l sum_j A_l[i, j]^2 sigma_j^2)``.
     """
     var = np.asarray(noise_std, dtype=float) ** 2
-    return np.sqrt(var + np.einsum("lij,j->i", A * A, var))
+    return np.sqrt(prediction_error_gain(A) @ var)
+
+
+def prediction_error_gain(A: np.ndarray) -> np.ndarray:
+    """``I + sum_l A_l * A_l`` (elementwise squares), shape ``(r, r)``.
+
+    The variance of the one-step error is this matrix times the noise variances: it
+    depends on the model only, so a caller whose noise estimate changes more often than
+    its model keeps it (:class:`~apc_gateway.control.gating.AdaptationGate`).
+    """
+    return np.eye(A.shape[1]) + np.einsum("lij->ij", A * A)

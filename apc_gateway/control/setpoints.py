@@ -80,9 +80,13 @@ class OperatingLimits:
 
     def clamp(self, ysp: ArrayLike) -> SetpointClamp:
         """Clamp setpoints into the limits; see :func:`clamp_setpoints`."""
-        if self._none and isinstance(ysp, np.ndarray) and ysp.shape == (self.size,):  # type: ignore[attr-defined]
+        if isinstance(ysp, np.ndarray) and ysp.shape == (self.size,):  # type: ignore[attr-defined]
+            # the per-sample path: the limits were checked when they were made
             sp = as_finite_vector(ysp, self.size, "ysp")
-            return SetpointClamp(values=sp, clamped=self._no_clamp, requested=sp)  # type: ignore[attr-defined]
+            if self._none:  # type: ignore[attr-defined]
+                return SetpointClamp(values=sp, clamped=self._no_clamp, requested=sp)  # type: ignore[attr-defined]
+            values = np.minimum(np.maximum(sp, self.low), self.high)
+            return SetpointClamp(values=values, clamped=values != sp, requested=sp)
         return clamp_setpoints(ysp, self.low, self.high)
 
 

@@ -7,6 +7,7 @@ import pytest
 
 from apc_gateway.control import AdaptationSettings, Mrls, NoiseEstimator
 from apc_gateway.control.gating import AdaptationGate, averaged_error_std
+from apc_gateway.control.noise import prediction_error_std
 
 A_TANK = np.array(
     [[[2.8, 0.03], [0.01, 2.8]], [[-2.61, -0.06], [-0.02, -2.6]], [[0.81, 0.03], [0.01, 0.8]]]
@@ -82,3 +83,24 @@ def test_dead_zone_fits_only_the_excess():
     assert est.theta[0, 0] == 0.0 and not est.updated  # inside the zone
     est.update(np.array([1.0]), np.array([0.3]))
     assert est.theta[0, 0] == pytest.approx(0.2, rel=1e-5)  # 0.3 - 0.1
+
+
+def test_cached_noise_bands_equal_the_direct_formulas(rng):
+    """Per model version the gate keeps the variance gains; the bands are the formulas'."""
+    settings = AdaptationSettings(reset_threshold=0.5, reset_sigma=4.0, dead_zone_sigma=3.0)
+    noise = NoiseEstimator(2)
+    gate = AdaptationGate(2, settings, noise)
+    for version in range(3):
+        A = rng.normal(0.0, 0.4, (3, 2, 2))
+        for _ in range(40):  # the noise estimate changes every sample before its first block
+            noise.update(rng.normal(0.0, 0.01, 2))
+            gate.decide(rng.normal(0.0, 0.01, 2), A, rng.normal(0.0, 0.01, 2), version)
+            np.testing.assert_allclose(
+                gate._sigma_one, prediction_error_std(A, noise.std), rtol=1e-12, atol=0
+            )
+            np.testing.assert_allclose(
+                gate._sigma_mean,
+                averaged_error_std(A, noise.std, gate.window),
+                rtol=1e-12,
+                atol=0,
+            )

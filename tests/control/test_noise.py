@@ -91,3 +91,25 @@ def test_prediction_error_std_of_the_increments_model_matches_a_simulation(rng):
     for lag in (1, 2):
         e[lag:] -= v[:-lag] @ A[lag - 1].T
     np.testing.assert_allclose(e[5:].std(axis=0), prediction_error_std(A, sig), rtol=0.01)
+
+
+def test_running_medians_equal_numpy_medians_of_the_block_so_far(rng):
+    """The sorted columns give exactly np.median of the pseudo-residuals seen so far."""
+    est = NoiseEstimator(3)
+    y = np.cumsum(rng.normal(0.0, 1.0, (300, 3)), axis=0) * 0.01 + rng.normal(0, 0.02, (300, 3))
+    d = np.abs(y[2:] - 2.0 * y[1:-1] + y[:-2])
+    scale = 1.0 / 0.6744897501960817 / np.sqrt(6.0)
+    scales = []
+    for k in range(300):
+        est.update(y[k])
+        done = k - 1  # pseudo-residuals seen: k - 1 from the third sample on
+        if done < 1:
+            continue
+        fill = done % 64
+        if fill == 0:  # a block completed at this sample
+            scales.append(np.median(d[done - 64 : done], axis=0) * scale)
+            expected = np.min(scales[-4:], axis=0) * _MIN_BIAS[min(len(scales), 4) - 1]
+            np.testing.assert_array_equal(est.std, expected)
+        elif not scales and fill >= 16:
+            np.testing.assert_array_equal(est.std, np.median(d[:fill], axis=0) * scale)
+    assert len(scales) == 4
