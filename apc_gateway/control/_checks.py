@@ -25,7 +25,7 @@ def as_finite_vector(value: ArrayLike, size: int, name: str) -> np.ndarray:
     MeasurementError
         If an element is NaN or infinite (the message names the first bad index).
     """
-    if type(value) is np.ndarray and value.dtype == np.float64 and value.shape == (size,):
+    if type(value) is np.ndarray and value.dtype == np.float64 and value.shape == (size,) and size:
         arr = value.copy()
         # one BLAS dot is finite only if every element is (NaN/inf always propagate); a
         # huge finite vector can overflow it, and then gets the element-wise check below

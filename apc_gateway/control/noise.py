@@ -33,7 +33,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from ._checks import positive_int
-from .errors import ParameterError
+from .errors import MeasurementError, ParameterError
 
 __all__ = ["NoiseEstimator", "prediction_error_gain", "prediction_error_std"]
 
@@ -124,8 +124,16 @@ class NoiseEstimator:
         self._seen = 0
 
     def update(self, y: np.ndarray) -> None:
-        """Add the measurement ``y(k)``, shape ``(r,)``."""
+        """Add the measurement ``y(k)``, shape ``(r,)``, finite.
+
+        Raises
+        ------
+        MeasurementError
+            If an element is NaN or infinite (nothing is changed).
+        """
         h = self._hist
+        if not all(map(math.isfinite, y.tolist())):
+            raise MeasurementError(f"noise estimator: y must be finite, got {y.tolist()}")
         if self._seen >= 2:
             for col, d in zip(self._sorted, np.abs(y - 2.0 * h[0] + h[1]).tolist(), strict=True):
                 insort(col, d)

@@ -61,7 +61,7 @@ class PredictionBand:
         self.alpha = float(alpha)
         self.clip = float(clip)
         self._ms = [0.0] * len(self.floors)  # running mean square of the errors
-        self._min_ms = [(1e-3 * f) ** 2 for f in self.floors]
+        self._min_ms = [(1e-3 * f) * (1e-3 * f) for f in self.floors]  # as numpy's square
         self._count = 0
 
     @property
@@ -97,7 +97,7 @@ class PredictionBand:
 
     def take(self, error: list[float], mask: list[bool]) -> None:
         """:meth:`update` on plain lists (the per-cycle path)."""
-        use = [m and math.isfinite(e) for e, m in zip(error, mask, strict=True)]
+        use = [m and math.isfinite(e * e) for e, m in zip(error, mask, strict=True)]
         if not any(use):
             return
         self._count += 1

@@ -113,3 +113,16 @@ def test_running_medians_equal_numpy_medians_of_the_block_so_far(rng):
         elif not scales and fill >= 16:
             np.testing.assert_array_equal(est.std, np.median(d[:fill], axis=0) * scale)
     assert len(scales) == 4
+
+
+def test_a_non_finite_measurement_is_refused_and_changes_nothing():
+    from apc_gateway.control import MeasurementError
+
+    est = NoiseEstimator(2)
+    for k in range(20):
+        est.update(np.array([0.01 * k, 0.0]))
+    before = (est.samples, est.std.copy(), est.version)
+    with pytest.raises(MeasurementError, match="noise estimator: y must be finite"):
+        est.update(np.array([np.nan, 0.0]))
+    assert (est.samples, est.version) == (before[0], before[2])
+    np.testing.assert_array_equal(est.std, before[1])

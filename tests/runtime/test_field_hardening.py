@@ -451,3 +451,21 @@ async def test_a_frozen_sensor_holds_the_output_from_before_its_stuck_readings_a
         step = np.abs(np.array([w["v1"], w["v2"]]) - prev)
         assert (step <= 1.0 + 1e-9).all(), (w, prev)  # rate_max 1 V/s at T = 1 s
         prev = np.array([w["v1"], w["v2"]])
+
+
+def test_prediction_band_skips_an_error_whose_square_overflows():
+    """An error beyond ~1.3e154 (a runaway prediction) is not taken into the scale."""
+    from apc_gateway.runtime.model_check import PredictionBand
+
+    band = PredictionBand([0.1], [8.0], [True])
+    band.update([1e200], [True])
+    assert band.scale.tolist() == [0.0]
+    band.update([0.01], [True])
+    assert band.scale.tolist() == [0.01]
+
+
+def test_operating_limit_clamp_of_an_empty_vector_is_a_dimension_error():
+    from apc_gateway.control import DimensionError, OperatingLimits
+
+    with pytest.raises(DimensionError):
+        OperatingLimits(0.0, 1.0, 1).clamp(np.array([]))
