@@ -322,8 +322,8 @@ class MimoApc(ControllerStateMixin, LawLimitsMixin):
         Changes nothing.
         """
         if self._observer is not None:
-            return self._observer.one_step(self._M)
-        return self._M @ self._x
+            return self._observer.predict_next()
+        return _dgemv(1.0, self._M, self._x)
 
     def drain_events(self) -> list[AdaptationEvent]:
         """Return the adaptation events since the last call (oldest first)."""

@@ -141,6 +141,9 @@ class AdaptationGate:
         self._next = 0
         self._key: tuple[int, int] | None = None
         self._gain_key: int | None = None
+        self._thr: np.ndarray | None = None
+        self._quiet = True
+        self._band = np.zeros(self.r)
         self._gain_one = np.zeros((self.r, self.r))
         self._gain_mean = np.zeros((self.r, self.r))
         self._sigma_one = np.zeros(self.r)
@@ -201,23 +204,26 @@ class AdaptationGate:
             var = sd * sd
             self._sigma_one = np.sqrt(self._gain_one @ var)
             self._sigma_mean = np.sqrt(self._gain_mean @ var) / self.window
-        thr = None
-        if self._reset_base is not None:
+            # what follows from them alone, kept with them (the per-sample path reuses it)
             thr = self._reset_base
-            if st.reset_sigma > 0:
+            if thr is not None and st.reset_sigma > 0:
                 thr = np.maximum(thr, st.reset_sigma * self._sigma_one)
+            self._thr = thr
+            self._quiet = not (sd > 0).all()
+            self._band = st.dead_zone_sigma * self._sigma_mean
+        thr = self._thr
         if not self.active:
             return GateDecision(True, True, True, thr)
         if not self.noise.ready:  # the gates need the noise level
             return GateDecision(False, False, False, thr)
-        quiet = not (sd > 0).all()  # no noise on some output: every change is information
+        quiet = self._quiet  # no noise on some output: every change is information
         excited = True
         if st.excitation_sigma > 0 and not quiet:
             z = y_change / sd
             excited = bool(z @ z >= 2.0 * self.r * st.excitation_sigma**2)
         model_error = True
         if st.dead_zone_sigma > 0:
-            self.error_band = st.dead_zone_sigma * self._sigma_mean
+            self.error_band = self._band
             full = self._filled == self.window
             model_error = full and bool((np.abs(self.error_mean) > self.error_band).any())
         return GateDecision(excited and model_error, excited, model_error, thr)

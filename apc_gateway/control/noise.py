@@ -94,7 +94,8 @@ class NoiseEstimator:
         self._fill = 0
         self._scales = np.zeros((0, self.r))
         self._count = 0
-        self._hist = np.zeros((2, self.r))
+        self._h0: list[float] = [0.0] * self.r  # y(k-1) and y(k-2), plain floats
+        self._h1: list[float] = [0.0] * self.r
         self._seen = 0
         self.std = np.zeros(self.r)
         self.version = 0
@@ -131,12 +132,12 @@ class NoiseEstimator:
         MeasurementError
             If an element is NaN or infinite (nothing is changed).
         """
-        h = self._hist
-        if not all(map(math.isfinite, y.tolist())):
-            raise MeasurementError(f"noise estimator: y must be finite, got {y.tolist()}")
-        if self._seen >= 2:
-            for col, d in zip(self._sorted, np.abs(y - 2.0 * h[0] + h[1]).tolist(), strict=True):
-                insort(col, d)
+        yl = np.asarray(y, dtype=float).reshape(-1).tolist()
+        if len(yl) != self.r or not all(map(math.isfinite, yl)):
+            raise MeasurementError(f"noise estimator: y must be {self.r} finite values, got {yl}")
+        if self._seen >= 2:  # float for float what numpy computes for y - 2 y1 + y2
+            for col, a, b, c in zip(self._sorted, yl, self._h0, self._h1, strict=True):
+                insort(col, abs(a - 2.0 * b + c))
             self._fill += 1
             self._count += 1
             if self._fill == self.block:
@@ -149,8 +150,7 @@ class NoiseEstimator:
             elif not self._scales.shape[0] and self._fill >= self.min_samples:
                 self.std = np.array(self._medians()) * (_MAD_TO_STD / _SQRT6)
                 self.version += 1
-        h[1] = h[0]
-        h[0] = y
+        self._h1, self._h0 = self._h0, yl
         self._seen += 1
 
     def _medians(self) -> list[float]:

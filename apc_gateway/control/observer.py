@@ -36,9 +36,12 @@ import math
 
 import numpy as np
 from numpy.typing import ArrayLike
+from scipy.linalg import blas
 
 from ._checks import positive_int
 from .errors import DimensionError, ParameterError
+
+_dgemv = blas.dgemv
 
 __all__ = ["FilteredPredictor", "observer_polynomial"]
 
@@ -138,6 +141,7 @@ class FilteredPredictor:
         for i in range(1, nt + 1):
             self._C[:, i * r : (i + 1) * r] = tc[i - 1] * eye_r
         self.K = np.zeros((r, dz))
+        self._one = np.zeros((r, dz))  # one_step's rows for the model of the last update
         self.H = np.zeros((r, s))
 
     def update(self, M: np.ndarray) -> None:
@@ -171,6 +175,16 @@ class FilteredPredictor:
             R = self._times_phi(R, top)
         self.K[:] = R
         self.H[:] = H
+        # one_step(M) as one product with z: the model's rows in the filtered slots, the
+        # filter's t_i on the diagonals of y_f(k-i+1), the constant over T(1)
+        one = self._one
+        one[:] = 0.0
+        one[:, :dA] = M[:, :dA]
+        one[:, ub : ub + s * ma] = M[:, dA : dA + s * ma]
+        for i in range(nt):
+            one[:, i * r : (i + 1) * r] += tc[i] * np.eye(r)
+        if self.bias:
+            one[:, -1] = M[:, -1] / self.gain
 
     def _times_phi(self, R: np.ndarray, top: np.ndarray) -> np.ndarray:
         """``R @ Phi`` from Phi's structure (the model rows, shifts, the input's filter).
@@ -212,6 +226,15 @@ class FilteredPredictor:
         uf = u - self.t @ z[ub : ub + self.nt * s].reshape(self.nt, s)
         z[ub + s : end] = z[ub : end - s].copy()
         z[ub : ub + s] = uf
+
+    def predict_next(self) -> np.ndarray:
+        """:meth:`one_step` for the model of the last :meth:`update`, in one product, ``(r,)``.
+
+        The per-cycle form (the loop's model check asks every cycle); equal to
+        ``one_step(M)`` up to rounding while ``M`` is the model last passed to
+        :meth:`update`.
+        """
+        return _dgemv(1.0, self._one, self.z)
 
     def one_step(self, M: np.ndarray) -> np.ndarray:
         """``y^(k+1)`` after :meth:`push_input` of ``u(k)``, from the filtered data, ``(r,)``.

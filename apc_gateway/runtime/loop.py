@@ -491,21 +491,23 @@ class ControlLoop:
             self._coasted + 1,
         )
         y = np.array([c.value for c in checked])
+        flags = [c.quality is not Quality.GOOD for c in checked]
         bad_keys: set[str] = set()
-        for name, c in zip(self.plan.outputs, checked, strict=True):
+        for name, c, flag in zip(self.plan.outputs, checked, flags, strict=True):
             st.y[name] = c.value
             st.quality[name] = c.quality.name
-            if c.quality is not Quality.GOOD:
+            if flag:
                 key = f"signal:{name}"
                 bad_keys.add(key)
                 self.faults.raise_(key, f"bad measurement: {c.detail or name}")
-        self.faults.clear_prefix("signal:", bad_keys)
+        if self.faults.active:
+            self.faults.clear_prefix("signal:", bad_keys)
         st.latched = self.measurements.latched()
-        bad = np.array([c.quality is not Quality.GOOD for c in checked])
-        st.inputs_good = not bad.any()
-        if bad.any():
+        any_bad = any(flags)
+        st.inputs_good = not any_bad
+        if any_bad:
             st.last_error = "bad measurement"
-        return y, bad
+        return y, np.array(flags)
 
     def _handle_mode_register(self, reading: Reading, good: bool) -> None:
         if self.plan.mode is None:

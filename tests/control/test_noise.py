@@ -122,7 +122,7 @@ def test_a_non_finite_measurement_is_refused_and_changes_nothing():
     for k in range(20):
         est.update(np.array([0.01 * k, 0.0]))
     before = (est.samples, est.std.copy(), est.version)
-    with pytest.raises(MeasurementError, match="noise estimator: y must be finite"):
+    with pytest.raises(MeasurementError, match="noise estimator: y must be 2 finite values"):
         est.update(np.array([np.nan, 0.0]))
     assert (est.samples, est.version) == (before[0], before[2])
     np.testing.assert_array_equal(est.std, before[1])

@@ -63,6 +63,8 @@ def test_filtered_free_response_equals_the_papers_for_consistent_data(rng, bias,
             np.testing.assert_allclose(obs.free_response(), paper.K @ x, rtol=1e-8, atol=1e-9)
             obs.push_input(us[k])
             np.testing.assert_allclose(obs.one_step(M), ys[k + 1], rtol=1e-8, atol=1e-9)
+            # the per-cycle form: the same prediction in one product
+            np.testing.assert_allclose(obs.predict_next(), obs.one_step(M), rtol=1e-12, atol=1e-12)
 
 
 def test_observer_polynomial_coefficients_and_checks():
