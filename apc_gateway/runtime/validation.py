@@ -182,10 +182,6 @@ class SignalValidator:
         self._run_count = 0
         self._run_motion = 0.0
 
-    def repeats(self, value: float) -> bool:
-        """Whether ``value`` equals the reading before it (the frozen check's run goes on)."""
-        return value == self._run_value
-
     def run_after(self, value: float) -> int:
         """Length of the identical run if ``value`` continues it (0: it does not).
 
