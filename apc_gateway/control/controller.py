@@ -361,7 +361,7 @@ class MimoApc(ControllerStateMixin, LawLimitsMixin):
             If a shape is wrong; nothing is changed.
         """
         yk = as_finite_vector(y, self.r, "y")
-        clamp = self.operating_limits.clamp(as_finite_vector(ysp, self.r, "ysp"))
+        clamp = self.operating_limits.clamp_checked(as_finite_vector(ysp, self.r, "ysp"))
         spk = clamp.values
         self._observe(yk, adapt)
         self._clamp = clamp

@@ -81,13 +81,19 @@ class OperatingLimits:
     def clamp(self, ysp: ArrayLike) -> SetpointClamp:
         """Clamp setpoints into the limits; see :func:`clamp_setpoints`."""
         if isinstance(ysp, np.ndarray) and ysp.shape == (self.size,):  # type: ignore[attr-defined]
-            # the per-sample path: the limits were checked when they were made
-            sp = as_finite_vector(ysp, self.size, "ysp")
-            if self._none:  # type: ignore[attr-defined]
-                return SetpointClamp(values=sp, clamped=self._no_clamp, requested=sp)  # type: ignore[attr-defined]
-            values = np.minimum(np.maximum(sp, self.low), self.high)
-            return SetpointClamp(values=values, clamped=values != sp, requested=sp)
+            return self.clamp_checked(as_finite_vector(ysp, self.size, "ysp"))
         return clamp_setpoints(ysp, self.low, self.high)
+
+    def clamp_checked(self, sp: np.ndarray) -> SetpointClamp:
+        """:meth:`clamp` of a finite float vector of shape ``(size,)`` the caller owns.
+
+        The per-sample path of the controller, which checked ``sp`` already; the limits
+        were checked when they were made.
+        """
+        if self._none:  # type: ignore[attr-defined]
+            return SetpointClamp(values=sp, clamped=self._no_clamp, requested=sp)  # type: ignore[attr-defined]
+        values = np.minimum(np.maximum(sp, self.low), self.high)
+        return SetpointClamp(values=values, clamped=values != sp, requested=sp)
 
 
 def clamp_setpoints(ysp: ArrayLike, low: ArrayLike, high: ArrayLike) -> SetpointClamp:

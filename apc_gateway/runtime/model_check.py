@@ -20,6 +20,7 @@ with ``scale_i`` a winsorised exponentially weighted RMS of the accepted one-ste
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -73,30 +74,21 @@ class PredictionBand:
         """Largest plausible error after ``horizon`` samples without a measurement, ``(r,)``."""
         return np.array(self._tolerances(np.asarray(horizon, dtype=float).tolist()))
 
-    def _tolerances(self, horizon: list[float]) -> list[float]:
+    def _tolerances(self, horizon: Sequence[float]) -> list[float]:
         return [
             sg * math.sqrt(ms) * math.sqrt(max(h, 1.0)) + fl
             for sg, ms, h, fl in zip(self.sigmas, self._ms, horizon, self.floors, strict=True)
         ]
 
-    def suspect(self, error: ArrayLike, horizon: ArrayLike) -> np.ndarray:
-        """Outputs whose prediction error is outside the band, boolean ``(r,)``."""
-        e = np.asarray(error, dtype=float).tolist()
-        return np.array(self.suspects(e, np.asarray(horizon, dtype=float).tolist()), dtype=bool)
-
-    def suspects(self, error: list[float], horizon: list[float]) -> list[bool]:
-        """:meth:`suspect` on plain lists (the per-cycle path), length ``r``."""
+    def suspects(self, error: Sequence[float], horizon: Sequence[float]) -> list[bool]:
+        """Outputs whose prediction error is outside the band, length ``r``."""
         return [
             on and not abs(e) <= tol
             for on, e, tol in zip(self.enabled, error, self._tolerances(horizon), strict=True)
         ]
 
-    def update(self, error: ArrayLike, mask: ArrayLike) -> None:
+    def take(self, error: Sequence[float], mask: Sequence[bool]) -> None:
         """Take the accepted one-step errors of the outputs in ``mask`` into the scale."""
-        self.take(np.asarray(error, dtype=float).tolist(), np.asarray(mask, dtype=bool).tolist())
-
-    def take(self, error: list[float], mask: list[bool]) -> None:
-        """:meth:`update` on plain lists (the per-cycle path)."""
         use = [m and math.isfinite(e * e) for e, m in zip(error, mask, strict=True)]
         if not any(use):
             return

@@ -458,9 +458,9 @@ def test_prediction_band_skips_an_error_whose_square_overflows():
     from apc_gateway.runtime.model_check import PredictionBand
 
     band = PredictionBand([0.1], [8.0], [True])
-    band.update([1e200], [True])
+    band.take([1e200], [True])
     assert band.scale.tolist() == [0.0]
-    band.update([0.01], [True])
+    band.take([0.01], [True])
     assert band.scale.tolist() == [0.01]
 
 
